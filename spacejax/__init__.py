@@ -1,0 +1,17 @@
+"""spacejax: a differentiable JAX simulator of a free-floating space robot with
+joint-actuator gain faults and the adaptive sliding-mode fault-tolerant controller
+(SMFTC) of Lei & Chen."""
+
+from .dynamics import (angular_momentum, coriolis_matrix, energy, forward_dynamics,
+                       inertia_coefficients, kinetic_energy, mass_matrix)
+from .joint import JointModel, base_rate, joint_accelerations, joint_inertia, joint_model
+from .params import RobotParams, paper_robot
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "RobotParams", "paper_robot",
+    "mass_matrix", "coriolis_matrix", "forward_dynamics", "kinetic_energy", "energy",
+    "angular_momentum", "inertia_coefficients",
+    "JointModel", "joint_model", "joint_inertia", "base_rate", "joint_accelerations",
+]

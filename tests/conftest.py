@@ -1,0 +1,4 @@
+import jax
+
+# Physics checks run in float64; float32 paths are exercised with explicit dtypes.
+jax.config.update("jax_enable_x64", True)
