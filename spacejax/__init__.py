@@ -15,3 +15,17 @@ __all__ = [
     "angular_momentum", "inertia_coefficients",
     "JointModel", "joint_model", "joint_inertia", "base_rate", "joint_accelerations",
 ]
+
+from .controllers import (CTC, SMFTC, ControlInfo, Observation, RefSample, SMFTCGains,
+                          SMFTCState, ctc, paper_gains, smftc)
+from .faults import FaultScenario, fault_gains, no_fault, paper_fault, step_fault
+from .reference import SineReference, paper_reference, sine_reference
+from .rollout import Metrics, PlantState, Trajectory, initial_state, simulate
+
+__all__ += [
+    "SMFTCGains", "paper_gains", "smftc", "ctc", "SMFTC", "CTC", "SMFTCState", "Observation",
+    "RefSample", "ControlInfo",
+    "FaultScenario", "step_fault", "paper_fault", "no_fault", "fault_gains",
+    "SineReference", "sine_reference", "paper_reference",
+    "simulate", "initial_state", "PlantState", "Trajectory", "Metrics",
+]

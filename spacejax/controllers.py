@@ -1,0 +1,234 @@
+"""Controllers with one interface: ``init(dtype) -> state`` and
+``step(state, obs, ref, model, dt) -> (tau, state, info)``.
+
+* :func:`smftc` is the adaptive sliding-mode fault-tolerant controller of eqs. (16)-(20).
+* :func:`ctc` is the computed-torque baseline of eq. (37), using the nominal model.
+
+Controllers are pytrees (gains are leaves), so ``vmap`` over gains, ``grad`` w.r.t. gains
+and batches of controllers need no special code.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._pytree import check_field, positive_finite, pytree_dataclass, repr_with_units
+from .dynamics import _coriolis_closed, inertia_coefficients, joint_trig, mass_entries
+from .joint import _dbar_entries, dbar_and_hbar, inv_sym2
+
+SIGNS = ("hard", "tanh", "sat")
+
+
+@pytree_dataclass
+class SMFTCGains:
+    """Gains of eqs. (16)-(20); all positive and finite.
+
+    Attributes:
+      k11, k12: super-twisting proportional gains of eq. (18) [s^-1/2 ... per joint].
+      k21, k22: integral (v) gains of eq. (19).
+      alpha: Lyapunov weight; it also scales the adaptation rate of eq. (20).
+      Gamma: adaptation gain of eq. (20).
+      eps: sliding-surface slope of eq. (16) [1/s].
+    """
+
+    k11: object
+    k12: object
+    k21: object
+    k22: object
+    alpha: object
+    Gamma: object
+    eps: object
+
+    def __post_init__(self):
+        for name in ("k11", "k12", "k21", "k22", "alpha", "Gamma", "eps"):
+            positive_finite("SMFTCGains", name, getattr(self, name))
+
+    def __repr__(self):
+        return repr_with_units(self, {"eps": "1/s"})
+
+
+def paper_gains() -> SMFTCGains:
+    """Section 5: k11 = 0.15, k12 = 0.8, k21 = 0.1, k22 = 0.2, alpha = 4.5, Gamma = 0.1, eps = 3."""
+    return SMFTCGains(k11=0.15, k12=0.8, k21=0.1, k22=0.2, alpha=4.5, Gamma=0.1, eps=3.0)
+
+
+class Observation(NamedTuple):
+    """What a controller measures at a sample: time [s], q (3,) [rad], qd (3,) [rad/s]."""
+
+    t: jax.Array
+    q: jax.Array
+    qd: jax.Array
+
+
+class RefSample(NamedTuple):
+    """Desired joint angle, rate and acceleration, each (2,)."""
+
+    q: jax.Array
+    qd: jax.Array
+    qdd: jax.Array
+
+
+class ControlInfo(NamedTuple):
+    """Per-sample outputs for logs: sliding variable S (2,) and fault estimate lam_hat (2,)."""
+
+    S: jax.Array
+    lam_hat: jax.Array
+
+
+class SMFTCState(NamedTuple):
+    v: jax.Array  # (2,) super-twisting integral term, eq. (19)
+    lam_hat: jax.Array  # (2,) diagonal of Lambda_hat, eq. (20)
+
+
+def smooth_sign(S, kind: str, width):
+    """sgn(S) (``"hard"``) or a boundary-layer surrogate of half-width ``width``."""
+    if kind == "hard":
+        return jnp.sign(S)
+    if kind == "tanh":
+        return jnp.tanh(S / width)
+    return jnp.clip(S / width, -1.0, 1.0)  # "sat"
+
+
+def safe_sqrt_abs(S):
+    """sqrt(|S|) whose derivative at S = 0 is 0 rather than inf (double-where trick)."""
+    a = jnp.abs(S)
+    pos = a > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, a, 1.0)), 0.0)
+
+
+@pytree_dataclass(static=("sign",))
+class SMFTC:
+    """Adaptive sliding-mode fault-tolerant controller, eqs. (16)-(20). Build with :func:`smftc`."""
+
+    gains: SMFTCGains
+    v0: object
+    lam_hat0: object
+    lam_bounds: object  # (lo, hi) or None for the literal law
+    sign_width: object
+    sign: str = "hard"
+
+    def __repr__(self):
+        return (f"SMFTC(gains={self.gains!r}, v0={self.v0}, lam_hat0={self.lam_hat0}, "
+                f"lam_bounds={self.lam_bounds}, sign={self.sign!r}, sign_width={self.sign_width})")
+
+    def init(self, dtype=None) -> SMFTCState:
+        return SMFTCState(v=jnp.asarray(self.v0, dtype), lam_hat=jnp.asarray(self.lam_hat0, dtype))
+
+    def step(self, state: SMFTCState, obs: Observation, ref: RefSample, model, dt):
+        g = self.gains
+        k1 = jnp.stack([jnp.asarray(g.k11), jnp.asarray(g.k12)])
+        k2 = jnp.stack([jnp.asarray(g.k21), jnp.asarray(g.k22)])
+        qd_r = obs.qd[1:]
+        e = obs.q[1:] - ref.q
+        ed = qd_r - ref.qd
+        S = ed + g.eps * e  # eq. (16)
+        sg = smooth_sign(S, self.sign, self.sign_width)
+        E = inertia_coefficients(model)
+        (b11, b12, b22), Hbar = dbar_and_hbar(E, joint_trig(obs.q), qd_r)
+        # eq. (18) with Dbar (Dbar^-1 Hbar qd_r) = Hbar qd_r, so no inverse is needed here.
+        w = -k1 * safe_sqrt_abs(S) * sg + state.v + ref.qdd - g.eps * ed
+        dbar_w = jnp.stack([b11 * w[0] + b12 * w[1], b12 * w[0] + b22 * w[1]])
+        tau = (dbar_w + Hbar @ qd_r) / state.lam_hat
+        v = state.v - 0.5 * dt * k2 * sg  # eq. (19), forward Euler at the sample rate
+        i11, i12, i22 = inv_sym2(b11, b12, b22)
+        r = jnp.stack([i11 * sg[0] + i12 * sg[1], i12 * sg[0] + i22 * sg[1]])
+        # eq. (20), diagonal of alpha Gamma Dbar^-T sgn(S) tau^T (Lambda_hat is diagonal)
+        lam_hat = state.lam_hat + dt * g.alpha * g.Gamma * r * tau
+        if self.lam_bounds is not None:
+            lam_hat = jnp.clip(lam_hat, self.lam_bounds[0], self.lam_bounds[1])
+        return tau, SMFTCState(v=v, lam_hat=lam_hat), ControlInfo(S=S, lam_hat=state.lam_hat)
+
+
+_DEFAULT_BOUNDS = (0.1, 2.0)
+
+
+def smftc(gains: SMFTCGains | None = None, *, v0=(0.1, 0.1), lam_hat0=(1.5, 1.5), sign="hard",
+          sign_width=0.05, lam_bounds=_DEFAULT_BOUNDS) -> SMFTC:
+    """The SMFTC of eqs. (16)-(20).
+
+    Args:
+      gains: :class:`SMFTCGains` (default :func:`paper_gains`).
+      v0: (2,) initial v of eq. (19). Section 5 uses (0.1, 0.1).
+      lam_hat0: (2,) initial fault estimate; Section 5 uses (1.5, 1.5) in case 5.1 and
+        (0.5, 0.8) in case 5.2.
+      sign: ``"hard"`` (true sgn), ``"tanh"`` (tanh(S/w)) or ``"sat"`` (clip(S/w, -1, 1)):
+        the smooth ones give useful gradients for tuning.
+      sign_width: boundary-layer width w of the smooth signs [rad/s]; ignored for "hard".
+      lam_bounds: (lo, hi) projection of lam_hat after each update (default (0.1, 2.0)),
+        or None for the literal eq. (20), which lets lam_hat cross zero (see docs).
+    """
+    gains = paper_gains() if gains is None else gains
+    if not isinstance(gains, SMFTCGains):
+        raise ValueError(f"gains = {gains!r} is invalid: must be an SMFTCGains")
+    if sign not in SIGNS:
+        raise ValueError(f"sign = {sign!r} is invalid: must be one of {SIGNS}")
+    arr = lambda x: np.asarray(x, dtype=float) if not hasattr(x, "aval") else x
+    check_field("smftc", "v0", v0, "finite", np.isfinite)
+    check_field("smftc", "lam_hat0", lam_hat0, "finite and non-zero",
+                lambda a: np.isfinite(a) & (a != 0))
+    if np.shape(v0) != (2,) or np.shape(lam_hat0) != (2,):
+        raise ValueError(f"v0 and lam_hat0 must have shape (2,), got {np.shape(v0)} and "
+                         f"{np.shape(lam_hat0)}")
+    if sign != "hard":
+        positive_finite("smftc", "sign_width", sign_width)
+    if lam_bounds is not None:
+        if np.shape(lam_bounds) != (2,):
+            raise ValueError(f"lam_bounds = {lam_bounds!r} is invalid: must be (lo, hi) or None")
+        lo, hi = lam_bounds
+        check_field("smftc", "lam_bounds", lo, "lo > 0 and finite", lambda a: np.isfinite(a) & (a > 0))
+        if all(not hasattr(x, "aval") for x in (lo, hi)) and not (np.isfinite(hi) and hi > lo):
+            raise ValueError(f"lam_bounds = {tuple(lam_bounds)!r} is invalid: must have lo < hi, both finite")
+        lam_bounds = arr(lam_bounds)
+    return SMFTC(gains=gains, v0=arr(v0), lam_hat0=arr(lam_hat0), lam_bounds=lam_bounds,
+                 sign_width=arr(sign_width), sign=sign)
+
+
+@pytree_dataclass
+class CTC:
+    """Computed-torque baseline of eq. (37) on the nominal model, blind to Lambda.
+
+    ``s_eps`` only sets the S = ed + s_eps e that is logged for comparison with SMFTC.
+    """
+
+    kp: object
+    kv: object
+    s_eps: object
+
+    def __repr__(self):
+        return repr_with_units(self, {"kp": "1/s^2", "kv": "1/s", "s_eps": "1/s"})
+
+    def init(self, dtype=None):
+        return ()
+
+    def step(self, state, obs: Observation, ref: RefSample, model, dt):
+        q, qd = obs.q, obs.qd
+        e = q[1:] - ref.q
+        ed = qd[1:] - ref.qd
+        E = inertia_coefficients(model)
+        trig = joint_trig(q)
+        c1, _, c2, _, c12, _ = trig
+        d00, d01, d02, *_ = mass_entries(E, c1, c12, c2)
+        b11, b12, b22 = _dbar_entries(E, c1, c12, c2)
+        hqd = _coriolis_closed(E, trig, qd) @ qd
+        cbar = hqd[1:] - jnp.stack([d01, d02]) * (hqd[0] / d00)  # eq. (12)
+        a = ref.qdd - self.kv * ed - self.kp * e
+        tau = jnp.stack([b11 * a[0] + b12 * a[1], b12 * a[0] + b22 * a[1]]) + cbar  # eq. (37)
+        S = ed + self.s_eps * e
+        return tau, state, ControlInfo(S=S, lam_hat=jnp.ones_like(S))
+
+
+def ctc(kp=10.0, kv=6.0, *, s_eps=3.0) -> CTC:
+    """Computed-torque controller tau = Dbar (qdd_d - kv ed - kp e) + Cbar, eq. (37).
+
+    Args:
+      kp: position gain [1/s^2] (Section 5: 10). kv: rate gain [1/s] (Section 5: 6).
+      s_eps: slope of the S logged for plots (SMFTC's eps = 3 by default).
+    """
+    positive_finite("ctc", "kp", kp)
+    positive_finite("ctc", "kv", kv)
+    positive_finite("ctc", "s_eps", s_eps)
+    return CTC(kp=np.asarray(kp, float), kv=np.asarray(kv, float), s_eps=np.asarray(s_eps, float))

@@ -1,0 +1,51 @@
+"""Desired joint trajectories q_rd(t): per-joint sinusoids with analytic derivatives."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._pytree import check_field, pytree_dataclass, repr_with_units
+
+
+@pytree_dataclass
+class SineReference:
+    """q_rd,i(t) = offset_i + amplitude_i sin(omega_i t + phase_i). Leaves (2,) each.
+
+    Attributes:
+      amplitude: [rad]; omega: angular frequency [rad/s]; phase: [rad]; offset: [rad].
+    """
+
+    amplitude: object
+    omega: object
+    phase: object
+    offset: object
+
+    def __post_init__(self):
+        for name in ("amplitude", "omega", "phase", "offset"):
+            check_field("SineReference", name, getattr(self, name), "finite",
+                        lambda a: np.isfinite(a))
+        check_field("SineReference", "omega", self.omega, ">= 0 [rad/s]", lambda a: a >= 0)
+
+    def __repr__(self):
+        return repr_with_units(self, {"amplitude": "rad", "omega": "rad/s", "phase": "rad",
+                                      "offset": "rad"})
+
+
+def sine_reference(amplitude=(1.0, 1.0), omega=(0.2 * np.pi, 0.2 * np.pi),
+                   phase=(0.0, 0.5 * np.pi), offset=(0.0, 0.0)) -> SineReference:
+    arr = lambda x: np.asarray(x, dtype=float) if not hasattr(x, "aval") else x
+    return SineReference(arr(amplitude), arr(omega), arr(phase), arr(offset))
+
+
+def paper_reference() -> SineReference:
+    """Section 5: theta1d = sin(0.2 pi t), theta2d = cos(0.2 pi t)."""
+    return sine_reference()
+
+
+def evaluate(ref: SineReference, t):
+    """(q_rd, qd_rd, qdd_rd), each (2,), at time t [s]."""
+    A, w = jnp.asarray(ref.amplitude), jnp.asarray(ref.omega)
+    arg = w * t + jnp.asarray(ref.phase)
+    s, c = jnp.sin(arg), jnp.cos(arg)
+    return jnp.asarray(ref.offset) + A * s, A * w * c, -A * w * w * s

@@ -1,0 +1,348 @@
+"""Closed-loop rollout: one ``lax.scan`` of sample -> control -> RK4 plant step.
+
+Discretisation: the controller samples every ``dt`` and its torque is held over the step
+(zero-order hold); its memory (v, lam_hat) is advanced by forward Euler at the sample rate.
+The plant is the full 3-DOF model of eq. (7) with Lambda(t) tau, integrated by classical
+RK4 over each step, with Lambda evaluated at the RK4 stage times.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .controllers import CTC, SMFTC, Observation, RefSample
+from .dynamics import forward_dynamics
+from .faults import FaultScenario, fault_gains, first_onset, no_fault
+from .joint import base_rate
+from .params import RobotParams
+from .reference import SineReference, evaluate, paper_reference
+
+OK, NONFINITE, BOUND = 0, 1, 2
+STATUS_NAMES = {OK: "ok", NONFINITE: "non-finite", BOUND: "bound exceeded"}
+
+
+class PlantState(NamedTuple):
+    """q (3,) [rad] and qd (3,) [rad/s], with q = [theta0, theta1, theta2]."""
+
+    q: jax.Array
+    qd: jax.Array
+
+
+class Metrics(NamedTuple):
+    """Scalar and per-joint (2,) summaries of one run (units in brackets).
+
+    Windows: ``all`` is the whole run; ``post`` starts at the first fault onset (the whole
+    run when nothing fails); ``last`` is the final ``window`` seconds.
+    """
+
+    rms_error: jax.Array  # (2,) [rad] whole run
+    rms_error_post: jax.Array  # (2,) [rad] after the first fault
+    rms_error_last: jax.Array  # (2,) [rad] last window
+    max_error: jax.Array  # (2,) [rad]
+    max_error_post: jax.Array  # (2,) [rad]
+    itae: jax.Array  # (2,) int t |e| dt [rad s^2]
+    itae_post: jax.Array  # (2,) int (t - t_post) |e| dt over t >= t_post [rad s^2]
+    max_tau: jax.Array  # (2,) max |tau| [N m]
+    control_effort: jax.Array  # (2,) int tau^2 dt [N^2 m^2 s]
+    chattering: jax.Array  # (2,) total variation of tau per second [N m / s]
+    lam_error_last: jax.Array  # (2,) mean |lam_hat - lam| over the last window
+    lam_settling_time: jax.Array  # (2,) time after the joint's onset until |lam_hat - lam|
+    #                              stays below ``lam_band`` [s]; inf if it never does
+    max_momentum: jax.Array  # () max |D[0,:] qd| [kg m^2/s]
+    status: jax.Array  # () int: 0 ok, 1 non-finite, 2 bound exceeded
+    t_fail: jax.Array  # () time of divergence [s], inf if none
+
+
+class Trajectory(NamedTuple):
+    """Time series (time first) of a run, decimated, plus its metrics.
+
+    t (N,) [s]; q, qd (N, 3); tau (N, 2) commanded torque [N m]; S (N, 2); lam (N, 2) true
+    gains; lam_hat (N, 2) estimate; e (N, 2) joint error q_r - q_rd [rad]; status () and
+    t_fail () as in :class:`Metrics`; metrics: :class:`Metrics`.
+    """
+
+    t: jax.Array
+    q: jax.Array
+    qd: jax.Array
+    tau: jax.Array
+    S: jax.Array
+    lam: jax.Array
+    lam_hat: jax.Array
+    e: jax.Array
+    status: jax.Array
+    t_fail: jax.Array
+    metrics: Metrics
+
+    def plot(self, **kw):
+        """Tracking, S, torque and lam_hat panels (see :func:`spacejax.plots.plot_trajectory`)."""
+        from .plots import plot_trajectory
+
+        return plot_trajectory(self, **kw)
+
+
+def initial_state(robot: RobotParams, reference: SineReference | None = None, *,
+                  theta0=0.0, dq_r=(0.0, 0.0), qd_r=(0.0, 0.0)) -> PlantState:
+    """Zero-momentum initial state: q_r(0) = q_rd(0) + dq_r, joint rates qd_r and the base
+    rate from conservation of angular momentum (theta0_dot = -D11^-1 D12 qd_r)."""
+    reference = paper_reference() if reference is None else reference
+    q_d0, _, _ = evaluate(reference, 0.0)
+    q = jnp.concatenate([jnp.reshape(jnp.asarray(theta0, q_d0.dtype), (1,)),
+                         q_d0 + jnp.asarray(dq_r, q_d0.dtype)])
+    qd_r = jnp.asarray(qd_r, q_d0.dtype)
+    w0 = base_rate(robot, q, qd_r)
+    return PlantState(q=q, qd=jnp.concatenate([jnp.reshape(w0, (1,)), qd_r]))
+
+
+class _Acc(NamedTuple):
+    sse: jax.Array
+    sse_post: jax.Array
+    sse_last: jax.Array
+    max_e: jax.Array
+    max_e_post: jax.Array
+    itae: jax.Array
+    itae_post: jax.Array
+    max_tau: jax.Array
+    effort: jax.Array
+    tv: jax.Array
+    tau_prev: jax.Array
+    lam_err_last: jax.Array
+    last_out: jax.Array
+    max_mom: jax.Array
+    status: jax.Array
+    t_fail: jax.Array
+
+
+def _zeros_acc(dtype):
+    z = jnp.zeros(2, dtype)
+    return _Acc(sse=z, sse_post=z, sse_last=z, max_e=z, max_e_post=z, itae=z, itae_post=z,
+                max_tau=z, effort=z, tv=z, tau_prev=z, lam_err_last=z,
+                last_out=jnp.full(2, -jnp.inf, dtype), max_mom=jnp.zeros((), dtype),
+                status=jnp.zeros((), jnp.int32), t_fail=jnp.full((), jnp.inf, dtype))
+
+
+def _rk4(robot, fault, x: PlantState, tau, t, dt):
+    def f(s, tt):
+        return PlantState(q=s.qd, qd=forward_dynamics(robot, s.q, s.qd, fault_gains(fault, tt) * tau))
+
+    def axpy(a, k):
+        return PlantState(q=x.q + a * k.q, qd=x.qd + a * k.qd)
+
+    k1 = f(x, t)
+    k2 = f(axpy(0.5 * dt, k1), t + 0.5 * dt)
+    k3 = f(axpy(0.5 * dt, k2), t + 0.5 * dt)
+    k4 = f(axpy(dt, k3), t + dt)
+    return PlantState(q=x.q + dt / 6 * (k1.q + 2 * k2.q + 2 * k3.q + k4.q),
+                      qd=x.qd + dt / 6 * (k1.qd + 2 * k2.qd + 2 * k3.qd + k4.qd))
+
+
+def _all_finite(tree):
+    leaves = jax.tree_util.tree_leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in leaves])) if leaves else True
+
+
+def _momentum(robot, x):
+    from .dynamics import angular_momentum
+
+    return angular_momentum(robot, x.q, x.qd)
+
+
+def _make_step(robot, model, controller, fault, reference, dt, t_post, t_last, lam_band,
+               bounds):
+    e_max, qd_max, tau_max = bounds
+    lam_true_final = jnp.asarray(fault.lam)
+    t_onset = jnp.asarray(fault.t_fault)
+
+    def step(carry, k):
+        x, cs, acc = carry
+        dtype = x.q.dtype
+        t = k.astype(dtype) * dt
+        rq, rqd, rqdd = evaluate(reference, t)
+        ref = RefSample(q=rq, qd=rqd, qdd=rqdd)
+        tau, cs_new, info = controller.step(cs, Observation(t=t, q=x.q, qd=x.qd), ref, model, dt)
+        lam = fault_gains(fault, t)
+        x_new = _rk4(robot, fault, x, tau, t, dt)
+        e = x.q[1:] - rq
+        alive = acc.status == OK
+        # divergence: flag once, freeze the scenario at its last good state
+        finite = (jnp.all(jnp.isfinite(x_new.q)) & jnp.all(jnp.isfinite(x_new.qd))
+                  & jnp.all(jnp.isfinite(tau)) & _all_finite(cs_new))
+        in_bounds = ((jnp.max(jnp.abs(e)) <= e_max) & (jnp.max(jnp.abs(x_new.qd)) <= qd_max)
+                     & (jnp.max(jnp.abs(tau)) <= tau_max))
+        fail_now = alive & ~(finite & in_bounds)
+        status = jnp.where(fail_now, jnp.where(finite, BOUND, NONFINITE), acc.status)
+        t_fail = jnp.where(fail_now, t, acc.t_fail)
+        keep = alive & ~fail_now
+        sel = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), new, old)
+        x_next = sel(x_new, x)
+        cs_next = sel(cs_new, cs)
+        w = jnp.where(alive, dt, 0.0)
+        tau_m = jnp.where(alive, tau, 0.0)
+        e_m = jnp.where(alive, e, 0.0)
+        ae = jnp.abs(e_m)
+        post = t >= t_post
+        last = t >= t_last
+        lam_err = jnp.abs(info.lam_hat - lam)
+        out = (lam_err > lam_band) & (t >= t_onset) & (lam_true_final < 1)
+        first = k == 0
+        acc = _Acc(
+            sse=acc.sse + w * e_m**2,
+            sse_post=acc.sse_post + jnp.where(post, w, 0.0) * e_m**2,
+            sse_last=acc.sse_last + jnp.where(last, w, 0.0) * e_m**2,
+            max_e=jnp.maximum(acc.max_e, ae),
+            max_e_post=jnp.maximum(acc.max_e_post, jnp.where(post, ae, 0.0)),
+            itae=acc.itae + w * t * ae,
+            itae_post=acc.itae_post + jnp.where(post, w * (t - t_post), 0.0) * ae,
+            max_tau=jnp.maximum(acc.max_tau, jnp.abs(tau_m)),
+            effort=acc.effort + w * tau_m**2,
+            tv=acc.tv + jnp.where(first | ~alive, 0.0, jnp.abs(tau_m - acc.tau_prev)),
+            tau_prev=tau_m,
+            lam_err_last=acc.lam_err_last + jnp.where(last & alive, dt, 0.0) * lam_err,
+            last_out=jnp.where(out & alive, t, acc.last_out),
+            max_mom=jnp.maximum(acc.max_mom, jnp.where(alive, jnp.abs(_momentum(robot, x)), 0.0)),
+            status=status,
+            t_fail=t_fail,
+        )
+        rec = (t, x.q, x.qd, tau, info.S, lam, info.lam_hat, e)
+        return (x_next, cs_next, acc), rec
+
+    return step
+
+
+def _finish(acc: _Acc, t_final, t_post, t_last, dt, fault) -> Metrics:
+    dtype = acc.sse.dtype
+    diverged = acc.status != OK
+    bad = lambda v: jnp.where(diverged, jnp.inf, v)
+    span = lambda a: jnp.maximum(a, dt)
+    t_onset = jnp.asarray(fault.t_fault, dtype)
+    faulty = jnp.asarray(fault.lam) < 1
+    never_settled = acc.last_out >= t_final - 1.5 * dt
+    settle = jnp.where(faulty, jnp.maximum(acc.last_out + dt - t_onset, 0.0), 0.0)
+    settle = jnp.where(faulty & never_settled, jnp.inf, settle)
+    return Metrics(
+        rms_error=bad(jnp.sqrt(acc.sse / t_final)),
+        rms_error_post=bad(jnp.sqrt(acc.sse_post / span(t_final - t_post))),
+        rms_error_last=bad(jnp.sqrt(acc.sse_last / span(t_final - t_last))),
+        max_error=bad(acc.max_e),
+        max_error_post=bad(acc.max_e_post),
+        itae=bad(acc.itae),
+        itae_post=bad(acc.itae_post),
+        max_tau=acc.max_tau,
+        control_effort=acc.effort,
+        chattering=acc.tv / t_final,
+        lam_error_last=bad(acc.lam_err_last / span(t_final - t_last)),
+        lam_settling_time=bad(settle),
+        max_momentum=acc.max_mom,
+        status=acc.status,
+        t_fail=acc.t_fail,
+    )
+
+
+def _cast(tree, dtype):
+    def c(x):
+        if x is None:
+            return None
+        a = jnp.asarray(x)
+        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) or jnp.issubdtype(a.dtype, jnp.integer) else a
+
+    return jax.tree_util.tree_map(c, tree)
+
+
+def _rollout(robot, model, controller, fault, reference, x0, *, n_steps, dt, decimate,
+             metrics_only, window, lam_band, bounds):
+    dtype = x0.q.dtype
+    t_final = n_steps * dt
+    t_post = first_onset(fault).astype(dtype)
+    t_last = jnp.asarray(t_final - window, dtype)
+    step = _make_step(robot, model, controller, fault, reference, dt, t_post, t_last, lam_band,
+                      bounds)
+    carry = (x0, controller.init(dtype), _zeros_acc(dtype))
+    if metrics_only:
+        def body(c, k):
+            c, _ = step(c, k)
+            return c, None
+
+        carry, _ = jax.lax.scan(body, carry, jnp.arange(n_steps, dtype=jnp.int32))
+        return _finish(carry[2], t_final, t_post, t_last, dt, fault)
+
+    def block(c, kb):
+        c, recs = jax.lax.scan(step, c, kb * decimate + jnp.arange(decimate, dtype=jnp.int32))
+        return c, jax.tree_util.tree_map(lambda r: r[0], recs)
+
+    carry, recs = jax.lax.scan(block, carry, jnp.arange(n_steps // decimate, dtype=jnp.int32))
+    m = _finish(carry[2], t_final, t_post, t_last, dt, fault)
+    t, q, qd, tau, S, lam, lam_hat, e = recs
+    return Trajectory(t=t, q=q, qd=qd, tau=tau, S=S, lam=lam, lam_hat=lam_hat, e=e,
+                      status=m.status, t_fail=m.t_fail, metrics=m)
+
+
+_rollout_jit = jax.jit(_rollout, static_argnames=("n_steps", "dt", "decimate", "metrics_only",
+                                                  "window", "lam_band", "bounds"))
+
+
+def n_steps_for(t_final, dt) -> int:
+    """Number of steps of length dt in t_final; ValueError unless t_final is a multiple."""
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt = {dt!r} is invalid: must be a finite number > 0 [s]")
+    if not (isinstance(t_final, (int, float)) and math.isfinite(t_final) and t_final > 0):
+        raise ValueError(f"t_final = {t_final!r} is invalid: must be a finite number > 0 [s]")
+    n = round(t_final / dt)
+    if n < 1 or abs(n * dt - t_final) > 1e-9 * max(1.0, t_final):
+        raise ValueError(f"t_final = {t_final!r} is invalid: must be a whole multiple of dt = {dt!r}")
+    return n
+
+
+def simulate(robot: RobotParams, controller, fault: FaultScenario | None = None,
+             reference: SineReference | None = None, *, t_final: float = 30.0,
+             dt: float = 1e-3, x0: PlantState | None = None, model: RobotParams | None = None,
+             decimate: int = 1, metrics_only: bool = False, window: float | None = None,
+             lam_band: float = 0.1, bounds=(math.pi, 100.0, 1e6), dtype=None):
+    """Run the closed loop from t = 0 to t_final.
+
+    Args:
+      robot: plant parameters (:class:`RobotParams`).
+      controller: :func:`smftc` or :func:`ctc` (anything with ``init``/``step``).
+      fault: :class:`FaultScenario` (default :func:`no_fault`).
+      reference: :class:`SineReference` (default :func:`paper_reference`).
+      t_final: horizon [s], a whole multiple of ``dt``. dt: sample and RK4 step [s].
+      x0: initial :class:`PlantState` (default :func:`initial_state`: q_r = q_rd(0), rest).
+      model: parameters the controller believes (default: the plant's, i.e. exact model).
+      decimate: keep every ``decimate``-th sample in the trajectory.
+      metrics_only: return :class:`Metrics` only (memory independent of the horizon).
+      window: length of the final window for ``*_last`` metrics [s] (default min(5, t_final)).
+      lam_band: band for the lam_hat settling time.
+      bounds: (max |e| [rad], max |qd| [rad/s], max |tau| [N m]); leaving them, or a
+        non-finite value, flags the run as diverged (status) and freezes it there.
+      dtype: float dtype of the rollout (default: float64 if x64 is enabled, else float32).
+
+    Returns:
+      :class:`Trajectory` (fields t, q, qd, tau, S, lam, lam_hat, e, status, t_fail, metrics)
+      or :class:`Metrics` when ``metrics_only``.
+    """
+    n = n_steps_for(t_final, dt)
+    if not isinstance(robot, RobotParams):
+        raise ValueError(f"robot = {robot!r} is invalid: must be a RobotParams")
+    if not (hasattr(controller, "init") and hasattr(controller, "step")):
+        raise ValueError(f"controller = {controller!r} is invalid: must come from smftc() or ctc()")
+    if not isinstance(decimate, int) or decimate < 1 or n % decimate:
+        raise ValueError(f"decimate = {decimate!r} is invalid: must be a positive integer "
+                         f"dividing the number of steps ({n})")
+    window = min(5.0, float(t_final)) if window is None else window
+    if not (isinstance(window, (int, float)) and 0 < window <= t_final):
+        raise ValueError(f"window = {window!r} is invalid: must be in (0, t_final]")
+    fault = no_fault() if fault is None else fault
+    reference = paper_reference() if reference is None else reference
+    model = robot if model is None else model
+    dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"dtype = {dtype!r} is invalid: must be a float dtype")
+    robot, model, controller, fault, reference = _cast((robot, model, controller, fault, reference), dtype)
+    x0 = initial_state(robot, reference) if x0 is None else x0
+    x0 = PlantState(*_cast(tuple(x0), dtype))
+    return _rollout_jit(robot, model, controller, fault, reference, x0, n_steps=n, dt=float(dt),
+                        decimate=decimate, metrics_only=bool(metrics_only), window=float(window),
+                        lam_band=float(lam_band), bounds=tuple(float(b) for b in bounds))
