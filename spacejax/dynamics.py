@@ -17,6 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ._numerics import sincos
 from .params import RobotParams
 
 _METHODS = ("closed", "energy")
@@ -56,9 +57,12 @@ def inertia_coefficients(robot: RobotParams):
 
 
 def joint_trig(q):
-    """cos/sin of theta1, theta2 and theta1 + theta2 (two sincos, one angle-sum identity)."""
-    c1, s1 = jnp.cos(q[1]), jnp.sin(q[1])
-    c2, s2 = jnp.cos(q[2]), jnp.sin(q[2])
+    """(c1, s1, c2, s2, c12, s12): cos/sin of theta1, theta2 and theta1 + theta2.
+
+    Two polynomial sincos and one angle-sum identity (see ``_numerics.sincos``).
+    """
+    s1, c1 = sincos(q[1])
+    s2, c2 = sincos(q[2])
     return c1, s1, c2, s2, c1 * c2 - s1 * s2, s1 * c2 + c1 * s2
 
 
@@ -80,6 +84,12 @@ def _sym3(d00, d01, d02, d11, d12, d22):
 
 
 def _coriolis_closed(E, trig, qd):
+    h = coriolis_entries(E, trig, qd)
+    return jnp.stack([jnp.stack(h[0:3]), jnp.stack(h[3:6]), jnp.stack(h[6:9])])
+
+
+def coriolis_entries(E, trig, qd):
+    """The nine entries of H (row-major) from shared trig values; qd may be a tuple."""
     e1, e2, e3, e4, e5, e6 = E
     c1, s1, c2, s2, c12, s12 = trig
     w0, w1, w2 = qd[0], qd[1], qd[2]
@@ -93,8 +103,21 @@ def _coriolis_closed(E, trig, qd):
     h20 = e5 * w0 * s12 + e6 * w01 * s2
     h21 = e6 * w01 * s2
     h22 = jnp.zeros_like(h21)
-    return jnp.stack([jnp.stack([h00, h01, h02]), jnp.stack([h10, h11, h12]),
-                      jnp.stack([h20, h21, h22])])
+    return h00, h01, h02, h10, h11, h12, h20, h21, h22
+
+
+def accelerations(E, trig, qd, tau):
+    """qdd as a tuple of three scalars from shared trig values (the rollout's hot path).
+
+    qd: three joint-rate scalars; tau: two torque scalars reaching the joints.
+    """
+    c1, _, c2, _, c12, _ = trig
+    h = coriolis_entries(E, trig, qd)
+    w0, w1, w2 = qd
+    r0 = -(h[0] * w0 + h[1] * w1 + h[2] * w2)
+    r1 = tau[0] - (h[3] * w0 + h[4] * w1 + h[5] * w2)
+    r2 = tau[1] - (h[6] * w0 + h[7] * w1)
+    return solve_sym3(*mass_entries(E, c1, c12, c2), (r0, r1, r2), stack=False)
 
 
 def kinetic_energy(robot: RobotParams, q, qd):
@@ -140,7 +163,7 @@ def coriolis_matrix(robot: RobotParams, q, qd, *, method: str = "closed"):
     return _coriolis_closed(inertia_coefficients(robot), joint_trig(q), qd)
 
 
-def solve_sym3(d00, d01, d02, d11, d12, d22, r):
+def solve_sym3(d00, d01, d02, d11, d12, d22, r, stack=True):
     """Solve the symmetric 3x3 system D x = r by the adjugate (no pivoting: D is SPD)."""
     a00 = d11 * d22 - d12 * d12
     a01 = d02 * d12 - d01 * d22
@@ -150,9 +173,10 @@ def solve_sym3(d00, d01, d02, d11, d12, d22, r):
     a22 = d00 * d11 - d01 * d01
     inv_det = 1.0 / (d00 * a00 + d01 * a01 + d02 * a02)
     r0, r1, r2 = r[0], r[1], r[2]
-    return jnp.stack([(a00 * r0 + a01 * r1 + a02 * r2) * inv_det,
-                      (a01 * r0 + a11 * r1 + a12 * r2) * inv_det,
-                      (a02 * r0 + a12 * r1 + a22 * r2) * inv_det])
+    x = ((a00 * r0 + a01 * r1 + a02 * r2) * inv_det,
+         (a01 * r0 + a11 * r1 + a12 * r2) * inv_det,
+         (a02 * r0 + a12 * r1 + a22 * r2) * inv_det)
+    return jnp.stack(x) if stack else x
 
 
 def forward_dynamics(robot: RobotParams, q, qd, tau, *, method: str = "closed"):
@@ -167,11 +191,8 @@ def forward_dynamics(robot: RobotParams, q, qd, tau, *, method: str = "closed"):
         D = mass_matrix(robot, q, method="energy")
         H = coriolis_matrix(robot, q, qd, method="energy")
         return jnp.linalg.solve(D, rhs - H @ qd)
-    E = inertia_coefficients(robot)
-    trig = joint_trig(q)
-    c1, _, c2, _, c12, _ = trig
-    d = mass_entries(E, c1, c12, c2)
-    return solve_sym3(*d, rhs - _coriolis_closed(E, trig, qd) @ qd)
+    return jnp.stack(accelerations(inertia_coefficients(robot), joint_trig(q),
+                                   (qd[0], qd[1], qd[2]), (tau[0], tau[1])))
 
 
 def angular_momentum(robot: RobotParams, q, qd, *, method: str = "closed"):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from ._numerics import sincos
 from ._pytree import check_field, pytree_dataclass, repr_with_units
 
 
@@ -47,5 +48,5 @@ def evaluate(ref: SineReference, t):
     """(q_rd, qd_rd, qdd_rd), each (2,), at time t [s]."""
     A, w = jnp.asarray(ref.amplitude), jnp.asarray(ref.omega)
     arg = w * t + jnp.asarray(ref.phase)
-    s, c = jnp.sin(arg), jnp.cos(arg)
+    s, c = sincos(arg)
     return jnp.asarray(ref.offset) + A * s, A * w * c, -A * w * w * s

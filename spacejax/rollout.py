@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .controllers import CTC, SMFTC, Observation, RefSample
-from .dynamics import forward_dynamics
+from .dynamics import accelerations, inertia_coefficients, joint_trig
 from .faults import FaultScenario, fault_gains, first_onset, no_fault
 from .joint import base_rate
 from .params import RobotParams
@@ -125,19 +125,26 @@ def _zeros_acc(dtype):
                 status=jnp.zeros((), jnp.int32), t_fail=jnp.full((), jnp.inf, dtype))
 
 
-def _rk4(robot, fault, x: PlantState, tau, t, dt):
-    def f(s, tt):
-        return PlantState(q=s.qd, qd=forward_dynamics(robot, s.q, s.qd, fault_gains(fault, tt) * tau))
+def _rk4(E, fault, x: PlantState, tau, t, dt):
+    """One classical RK4 step of eq. (7) with Lambda(t) tau held over the step."""
 
-    def axpy(a, k):
-        return PlantState(q=x.q + a * k.q, qd=x.qd + a * k.qd)
+    def f(q, w, tt):
+        trig = joint_trig(q)
+        lam = fault_gains(fault, tt)
+        return w, accelerations(E, trig, w, (lam[0] * tau[0], lam[1] * tau[1]))
 
-    k1 = f(x, t)
-    k2 = f(axpy(0.5 * dt, k1), t + 0.5 * dt)
-    k3 = f(axpy(0.5 * dt, k2), t + 0.5 * dt)
-    k4 = f(axpy(dt, k3), t + dt)
-    return PlantState(q=x.q + dt / 6 * (k1.q + 2 * k2.q + 2 * k3.q + k4.q),
-                      qd=x.qd + dt / 6 * (k1.qd + 2 * k2.qd + 2 * k3.qd + k4.qd))
+    def axpy(y, a, k):
+        return tuple(yi + a * ki for yi, ki in zip(y, k))
+
+    q = (x.q[0], x.q[1], x.q[2])
+    w = (x.qd[0], x.qd[1], x.qd[2])
+    k1q, k1w = f(q, w, t)
+    k2q, k2w = f(axpy(q, 0.5 * dt, k1q), axpy(w, 0.5 * dt, k1w), t + 0.5 * dt)
+    k3q, k3w = f(axpy(q, 0.5 * dt, k2q), axpy(w, 0.5 * dt, k2w), t + 0.5 * dt)
+    k4q, k4w = f(axpy(q, dt, k3q), axpy(w, dt, k3w), t + dt)
+    comb = lambda y, a, b, c, d: jnp.stack([yi + dt / 6 * (ai + 2 * bi + 2 * ci + di)
+                                            for yi, ai, bi, ci, di in zip(y, a, b, c, d)])
+    return PlantState(q=comb(q, k1q, k2q, k3q, k4q), qd=comb(w, k1w, k2w, k3w, k4w))
 
 
 def _all_finite(tree):
@@ -157,6 +164,8 @@ def _make_step(robot, model, controller, fault, reference, dt, t_post, t_last, l
     lam_true_final = jnp.asarray(fault.lam)
     t_onset = jnp.asarray(fault.t_fault)
 
+    E_plant = inertia_coefficients(robot)
+
     def step(carry, k):
         x, cs, acc = carry
         dtype = x.q.dtype
@@ -165,7 +174,7 @@ def _make_step(robot, model, controller, fault, reference, dt, t_post, t_last, l
         ref = RefSample(q=rq, qd=rqd, qdd=rqdd)
         tau, cs_new, info = controller.step(cs, Observation(t=t, q=x.q, qd=x.qd), ref, model, dt)
         lam = fault_gains(fault, t)
-        x_new = _rk4(robot, fault, x, tau, t, dt)
+        x_new = _rk4(E_plant, fault, x, tau, t, dt)
         e = x.q[1:] - rq
         alive = acc.status == OK
         # divergence: flag once, freeze the scenario at its last good state
@@ -253,7 +262,7 @@ def _cast(tree, dtype):
 
 
 def _rollout(robot, model, controller, fault, reference, x0, *, n_steps, dt, decimate,
-             metrics_only, window, lam_band, bounds):
+             metrics_only, window, lam_band, bounds, checkpoint=None):
     dtype = x0.q.dtype
     t_final = n_steps * dt
     t_post = first_onset(fault).astype(dtype)
@@ -266,7 +275,16 @@ def _rollout(robot, model, controller, fault, reference, x0, *, n_steps, dt, dec
             c, _ = step(c, k)
             return c, None
 
-        carry, _ = jax.lax.scan(body, carry, jnp.arange(n_steps, dtype=jnp.int32))
+        if checkpoint is None:
+            carry, _ = jax.lax.scan(body, carry, jnp.arange(n_steps, dtype=jnp.int32))
+        else:
+            # Reverse mode stores one carry per chunk and recomputes inside it.
+            @jax.checkpoint
+            def chunk(c, kb):
+                c, _ = jax.lax.scan(body, c, kb * checkpoint + jnp.arange(checkpoint, dtype=jnp.int32))
+                return c, None
+
+            carry, _ = jax.lax.scan(chunk, carry, jnp.arange(n_steps // checkpoint, dtype=jnp.int32))
         return _finish(carry[2], t_final, t_post, t_last, dt, fault)
 
     def block(c, kb):
@@ -281,7 +299,7 @@ def _rollout(robot, model, controller, fault, reference, x0, *, n_steps, dt, dec
 
 
 _rollout_jit = jax.jit(_rollout, static_argnames=("n_steps", "dt", "decimate", "metrics_only",
-                                                  "window", "lam_band", "bounds"))
+                                                  "window", "lam_band", "bounds", "checkpoint"))
 
 
 def n_steps_for(t_final, dt) -> int:
@@ -300,7 +318,8 @@ def simulate(robot: RobotParams, controller, fault: FaultScenario | None = None,
              reference: SineReference | None = None, *, t_final: float = 30.0,
              dt: float = 1e-3, x0: PlantState | None = None, model: RobotParams | None = None,
              decimate: int = 1, metrics_only: bool = False, window: float | None = None,
-             lam_band: float = 0.1, bounds=(math.pi, 100.0, 1e6), dtype=None):
+             lam_band: float = 0.1, bounds=(math.pi, 100.0, 1e6), dtype=None,
+             checkpoint: int | None = None):
     """Run the closed loop from t = 0 to t_final.
 
     Args:
@@ -318,6 +337,9 @@ def simulate(robot: RobotParams, controller, fault: FaultScenario | None = None,
       bounds: (max |e| [rad], max |qd| [rad/s], max |tau| [N m]); leaving them, or a
         non-finite value, flags the run as diverged (status) and freezes it there.
       dtype: float dtype of the rollout (default: float64 if x64 is enabled, else float32).
+      checkpoint: with ``metrics_only``, rematerialise reverse-mode gradients in chunks of
+        this many steps (``jax.checkpoint``): memory ~ n_steps / checkpoint carries instead
+        of one per step. Must divide the number of steps. Values are unchanged.
 
     Returns:
       :class:`Trajectory` (fields t, q, qd, tau, S, lam, lam_hat, e, status, t_fail, metrics)
@@ -334,6 +356,10 @@ def simulate(robot: RobotParams, controller, fault: FaultScenario | None = None,
     window = min(5.0, float(t_final)) if window is None else window
     if not (isinstance(window, (int, float)) and 0 < window <= t_final):
         raise ValueError(f"window = {window!r} is invalid: must be in (0, t_final]")
+    if checkpoint is not None and (not isinstance(checkpoint, int) or checkpoint < 1
+                                   or n % checkpoint or not metrics_only):
+        raise ValueError(f"checkpoint = {checkpoint!r} is invalid: must be a positive integer "
+                         f"dividing the number of steps ({n}), with metrics_only=True")
     fault = no_fault() if fault is None else fault
     reference = paper_reference() if reference is None else reference
     model = robot if model is None else model
@@ -345,4 +371,5 @@ def simulate(robot: RobotParams, controller, fault: FaultScenario | None = None,
     x0 = PlantState(*_cast(tuple(x0), dtype))
     return _rollout_jit(robot, model, controller, fault, reference, x0, n_steps=n, dt=float(dt),
                         decimate=decimate, metrics_only=bool(metrics_only), window=float(window),
-                        lam_band=float(lam_band), bounds=tuple(float(b) for b in bounds))
+                        lam_band=float(lam_band), bounds=tuple(float(b) for b in bounds),
+                        checkpoint=checkpoint)

@@ -1,0 +1,59 @@
+"""Small numerical kernels for the hot loop.
+
+``sincos`` is a polynomial sine/cosine made of multiply-adds: on CPU XLA's float64 sin/cos
+cost ~15 ns each and dominated the rollout. Range reduction to [-pi/4, pi/4] uses a
+three-part Cody-Waite split of pi/2; Taylor polynomials of degree 15/16 are accurate to
+rounding there (tests compare with jnp.sin/cos).
+
+``materialize`` forces a value into its own buffer: XLA on CPU otherwise fuses the
+producer into every consumer and recomputes it in each (an identity ``lax.cond`` on an
+unbatched run-time predicate is a kernel boundary; ``optimization_barrier`` is not on CPU).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+_PIO2_1 = 1.5707963267341256e+00  # first 33 bits of pi/2
+_PIO2_2 = 6.0771005065061922e-11  # next 33 bits
+_PIO2_3 = 2.0222662487959506e-21  # remainder
+
+
+def _fact(n):
+    out = 1.0
+    for i in range(2, n + 1):
+        out *= i
+    return out
+
+
+_SIN = [(-1.0) ** k / _fact(2 * k + 1) for k in range(8)]  # r - r^3/3! + ... + r^15/15!
+_COS = [(-1.0) ** k / _fact(2 * k) for k in range(9)]  # 1 - r^2/2! + ... + r^16/16!
+
+
+def _horner(coeffs, x):
+    acc = coeffs[-1]
+    for c in coeffs[-2::-1]:
+        acc = acc * x + c
+    return acc
+
+
+def sincos(x):
+    """(sin x, cos x) from multiply-adds; exact to a few ulp for |x| < 1e5."""
+    x = jnp.asarray(x)
+    n = jnp.round(x * (2.0 / np.pi))
+    r = ((x - n * _PIO2_1) - n * _PIO2_2) - n * _PIO2_3
+    r2 = r * r
+    s = r * _horner(_SIN, r2)
+    c = _horner(_COS, r2)
+    quad = n.astype(jnp.int32) & 3
+    sin = jnp.where(quad == 0, s, jnp.where(quad == 1, c, jnp.where(quad == 2, -s, -c)))
+    cos = jnp.where(quad == 0, c, jnp.where(quad == 1, -s, jnp.where(quad == 2, -c, s)))
+    return sin, cos
+
+
+def materialize(tree, pred):
+    """Identity on ``tree``; ``pred`` must be an unbatched run-time boolean that is True."""
+    # The false branch differs so that XLA cannot fold the conditional away.
+    return jax.lax.cond(pred, lambda t: t, lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), tree)
