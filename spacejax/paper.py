@@ -91,6 +91,8 @@ def _pair(a):
 
 
 def _row(case, ckey, label, traj, runtime, has_estimate, faulty):
+    from .rollout import STATUS_NAMES
+
     m = traj.metrics
     t = np.asarray(traj.t, float)
     lam_hat = np.asarray(traj.lam_hat, float)
@@ -99,7 +101,7 @@ def _row(case, ckey, label, traj, runtime, has_estimate, faulty):
     last = ok & (t >= t_end - min(5.0, t_end))
     row = dict(
         case=case, controller=ckey, label=label,
-        status={0: "ok", 1: "non-finite", 2: "bound exceeded"}.get(int(m.status), str(int(m.status))),
+        status=STATUS_NAMES.get(int(m.status), str(int(m.status))),
         t_fail=_num(m.t_fail),
         rms_error=_pair(m.rms_error), rms_error_post=_pair(m.rms_error_post),
         rms_error_last=_pair(m.rms_error_last), max_error=_pair(m.max_error),
@@ -156,11 +158,13 @@ def metrics_markdown(rows, config) -> str:
             if r["lam_settling_time"] is None:
                 settle = "n/a (no fault)"
             else:
-                settle = dv or " / ".join("never" if v is None else _f(v) for v in r["lam_settling_time"])
-        cells = [r["case"], r["label"], r["status"], _f(r["t_fail"]) if r["t_fail"] is not None else "\u2014",
+                settle = dv or " / ".join("never" if v is None else _f(v)
+                                          for v in r["lam_settling_time"])
+        cells = [r["case"], r["label"], r["status"], _f(r["t_fail"]),
                  dv or _fp(r["rms_error"]), dv or _fp(r["rms_error_post"]),
                  dv or _fp(r["rms_error_last"]), dv or _fp(r["max_error"]),
-                 dv or _fp(r["itae_post"]), _fp(r["max_tau"]), _fp(r["chattering"]), lam_err, settle]
+                 dv or _fp(r["itae_post"]), _fp(r["max_tau"]), _fp(r["chattering"]), lam_err,
+                 settle]
         lines.append("| " + " | ".join(cells) + " |")
     est = ["| case | controller | mean λ̂ last " + f"{win:g} s | final λ̂ | min λ̂ | max λ̂ | "
            "first t with λ̂ ≤ 0 [s] |", "|---|---|---|---|---|---|---|"]
@@ -254,12 +258,17 @@ def main(argv=None) -> int:
                   lam_bounds_projected=list(default_bounds), ctc=CTC_GAINS,
                   smftc_gains={f.name: float(np.asarray(getattr(gains, f.name)))
                                for f in dataclasses.fields(gains)})
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"{PROG}: error: cannot create {str(out)!r}: {exc}", file=sys.stderr)
+        return 1
     print(f"{PROG}: dt = {args.dt:g} s, t_final = {args.t_final:g} s ({n_steps} steps), "
           f"dtype {args.dtype}; output -> {out}", flush=True)
     if args.t_final <= 15.0:
+        also = " nor the joint-1 fault at 10 s" if args.t_final <= 10 else ""
         print(f"{PROG}: note: t_final <= 15 s, so case 5.2 does not reach the joint-2 fault "
-              "at 15 s" + (" nor the joint-1 fault at 10 s" if args.t_final <= 10 else ""), flush=True)
+              f"at 15 s{also}", flush=True)
 
     t_start = time.perf_counter()
     rows, written, trajs_by_case = [], [], {}
@@ -277,8 +286,12 @@ def main(argv=None) -> int:
             i += 1
             print(f"[{i}/{total}] {case_title}: {label} ...", end=" ", flush=True)
             t0 = time.perf_counter()
-            traj = simulate(robot, controllers[ckey], fault, t_final=args.t_final, dt=args.dt,
-                            decimate=decimate, window=window, dtype=dtype)
+            try:
+                traj = simulate(robot, controllers[ckey], fault, t_final=args.t_final,
+                                dt=args.dt, decimate=decimate, window=window, dtype=dtype)
+            except ValueError as exc:  # the library's argument checks
+                print(flush=True)  # end the progress line
+                return _err(exc)
             traj = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(traj))
             dt_run = time.perf_counter() - t0
             row = _row(case, ckey, label, traj, dt_run, ckey != "ctc",

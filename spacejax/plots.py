@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -328,7 +328,8 @@ def plot_torque(trajs, fault=None, ax=None, *, applied=False, scale="linear", li
     what = "applied torque \u03bb\u03c4" if applied else "commanded torque \u03c4"
     sym = "\u03bb\u03c4" if applied else "\u03c4"
     return _per_joint(trajs, fault, ax, "tau",
-                      lambda j: (f"|{sym}{j + 1}|" if scale == "log" else f"{sym}{j + 1}") + " [N m]",
+                      lambda j: (f"|{sym}{j + 1}|" if scale == "log" else f"{sym}{j + 1}")
+                      + " [N m]",
                       lambda j: f"{JOINT_NAMES[j]}: {what}{j + 1}",
                       scale=scale, linthresh=linthresh, styles=styles, title=title, xlim=xlim,
                       ylim=ylim, focus=focus,
@@ -497,7 +498,8 @@ def plot_heatmap(x, y, Z, *, ax=None, xlabel="x", ylabel="y", zlabel="value", ti
                  yscale="linear", mark=None, annotate=False, fmt="{:.2g}"):
     """Colour map of ``Z[i, j]`` at ``(x[j], y[i])`` (Z has shape (len(y), len(x))).
 
-    Grids may be non-uniform (cells are centred on the points). Non-finite cells are grey.
+    x and y increase; grids may be non-uniform (cells are centred on the points, in log
+    space on a log axis). Non-finite cells are grey.
     ``log``: logarithmic colour scale (non-positive cells grey). ``mark``: a point
     ``(x0, y0)`` or ``{label: (x0, y0)}`` drawn as stars (e.g. the paper's gains).
     ``annotate``: write each value in its cell with ``fmt``. Returns the Figure.
@@ -514,11 +516,14 @@ def plot_heatmap(x, y, Z, *, ax=None, xlabel="x", ylabel="y", zlabel="value", ti
     cm = (matplotlib.colormaps[cmap] if isinstance(cmap, str) else cmap).with_extremes(bad="0.8")
     good = Z[~bad]
     if log and good.size:
-        norm = mcolors.LogNorm(vmin=vmin or good.min(), vmax=vmax or good.max())
+        norm = mcolors.LogNorm(vmin=vmin if vmin is not None else good.min(),
+                               vmax=vmax if vmax is not None else good.max())
     else:
-        norm = mcolors.Normalize(vmin=vmin if vmin is not None else (good.min() if good.size else 0),
-                                 vmax=vmax if vmax is not None else (good.max() if good.size else 1))
-    mesh = a.pcolormesh(x, y, Zm, shading="nearest", cmap=cm, norm=norm)
+        lo = vmin if vmin is not None else (good.min() if good.size else 0.0)
+        hi = vmax if vmax is not None else (good.max() if good.size else 1.0)
+        norm = mcolors.Normalize(vmin=lo, vmax=hi)
+    mesh = a.pcolormesh(_cell_edges(x, xscale), _cell_edges(y, yscale), Zm, shading="flat",
+                        cmap=cm, norm=norm)
     fig.colorbar(mesh, ax=a, label=zlabel)
     a.set_xscale(xscale)
     a.set_yscale(yscale)
@@ -531,18 +536,31 @@ def plot_heatmap(x, y, Z, *, ax=None, xlabel="x", ylabel="y", zlabel="value", ti
     if mark is not None:
         marks = mark if isinstance(mark, Mapping) else {None: mark}
         for lab, (mx, my) in marks.items():
-            a.plot([mx], [my], marker="*", ms=14, color="r", mec="k", ls="none", label=lab)
-        if any(lab is not None for lab in marks):
-            a.legend(fontsize=8)
+            a.plot([mx], [my], marker="*", ms=14, color="r", mec="k", ls="none",
+                   label=lab if lab is not None else "_nolegend_")
     if bad.any():
         a.plot([], [], marker="s", ms=8, ls="none", color="0.8",
-               label="non-finite" + (" / \u2264 0" if log else ""))
-        a.legend(fontsize=8)
+               label="non-finite" + (" or \u2264 0" if log else ""))
+    if a.get_legend_handles_labels()[0]:  # below the axes, clear of the cells
+        a.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=3,
+                 frameon=False)
     a.set_xlabel(xlabel)
     a.set_ylabel(ylabel)
     if title:
         a.set_title(title)
     return fig
+
+
+def _cell_edges(c, scale):
+    """Cell edges around sorted-or-not centres c: midpoints (geometric on a log axis)."""
+    log = scale == "log" and c.size and (c > 0).all()
+    u = np.log(c) if log else c.astype(float)
+    if u.size == 1:
+        e = np.array([u[0] - 0.5, u[0] + 0.5]) if not log else np.array([u[0] - 0.4, u[0] + 0.4])
+    else:
+        mid = 0.5 * (u[1:] + u[:-1])
+        e = np.concatenate([[u[0] - (mid[0] - u[0])], mid, [u[-1] + (u[-1] - mid[-1])]])
+    return np.exp(e) if log else e
 
 
 _STEP_KEYS = ("step", "iteration", "iter", "epoch", "generation")
@@ -616,6 +634,7 @@ def save_figure(fig, path, *, dpi=150, close=True) -> Path:
     fig.savefig(path, dpi=dpi)
     if close:
         plt = sys.modules.get("matplotlib.pyplot")  # only if the caller imported pyplot
-        if plt is not None and getattr(fig, "number", None) is not None and plt.fignum_exists(fig.number):
+        num = getattr(fig, "number", None)
+        if plt is not None and num is not None and plt.fignum_exists(num):
             plt.close(fig)
     return path

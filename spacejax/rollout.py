@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .controllers import CTC, SMFTC, Observation, RefSample
+from ._numerics import materialize
 from .dynamics import accelerations, inertia_coefficients, joint_trig
 from .faults import FaultScenario, fault_gains, first_onset, no_fault
 from .joint import base_rate
@@ -125,13 +126,13 @@ def _zeros_acc(dtype):
                 status=jnp.zeros((), jnp.int32), t_fail=jnp.full((), jnp.inf, dtype))
 
 
-def _rk4(E, fault, x: PlantState, tau, t, dt):
+def _rk4(E, fault, x: PlantState, tau, t, dt, bar):
     """One classical RK4 step of eq. (7) with Lambda(t) tau held over the step."""
 
     def f(q, w, tt):
-        trig = joint_trig(q)
+        trig = bar(joint_trig(q))
         lam = fault_gains(fault, tt)
-        return w, accelerations(E, trig, w, (lam[0] * tau[0], lam[1] * tau[1]))
+        return bar((w, accelerations(E, trig, w, (lam[0] * tau[0], lam[1] * tau[1]))))
 
     def axpy(y, a, k):
         return tuple(yi + a * ki for yi, ki in zip(y, k))
@@ -170,11 +171,14 @@ def _make_step(robot, model, controller, fault, reference, dt, t_post, t_last, l
         x, cs, acc = carry
         dtype = x.q.dtype
         t = k.astype(dtype) * dt
-        rq, rqd, rqdd = evaluate(reference, t)
+        # k >= 0 is always true but unknown to XLA: each bar(...) is a kernel boundary that
+        # stops XLA from recomputing shared values in every consumer (_numerics.materialize).
+        bar = lambda tree: materialize(tree, k >= 0)
+        rq, rqd, rqdd = bar(evaluate(reference, t))
         ref = RefSample(q=rq, qd=rqd, qdd=rqdd)
-        tau, cs_new, info = controller.step(cs, Observation(t=t, q=x.q, qd=x.qd), ref, model, dt)
+        tau, cs_new, info = bar(controller.step(cs, Observation(t=t, q=x.q, qd=x.qd), ref, model, dt))
         lam = fault_gains(fault, t)
-        x_new = _rk4(E_plant, fault, x, tau, t, dt)
+        x_new = _rk4(E_plant, fault, x, tau, t, dt, bar)
         e = x.q[1:] - rq
         alive = acc.status == OK
         # divergence: flag once, freeze the scenario at its last good state
@@ -275,16 +279,17 @@ def _rollout(robot, model, controller, fault, reference, x0, *, n_steps, dt, dec
             c, _ = step(c, k)
             return c, None
 
-        if checkpoint is None:
-            carry, _ = jax.lax.scan(body, carry, jnp.arange(n_steps, dtype=jnp.int32))
-        else:
-            # Reverse mode stores one carry per chunk and recomputes inside it.
-            @jax.checkpoint
-            def chunk(c, kb):
-                c, _ = jax.lax.scan(body, c, kb * checkpoint + jnp.arange(checkpoint, dtype=jnp.int32))
-                return c, None
+        # Steps run in blocks (an inner scan): measured ~20 % faster than one flat scan on
+        # CPU. With ``checkpoint``, each block is rematerialised in reverse mode.
+        blk = checkpoint or next(b for b in (10, 8, 5, 4, 2, 1) if n_steps % b == 0)
 
-            carry, _ = jax.lax.scan(chunk, carry, jnp.arange(n_steps // checkpoint, dtype=jnp.int32))
+        def block(c, kb):
+            c, _ = jax.lax.scan(body, c, kb * blk + jnp.arange(blk, dtype=jnp.int32))
+            return c, None
+
+        if checkpoint is not None:
+            block = jax.checkpoint(block)
+        carry, _ = jax.lax.scan(block, carry, jnp.arange(n_steps // blk, dtype=jnp.int32))
         return _finish(carry[2], t_final, t_post, t_last, dt, fault)
 
     def block(c, kb):
