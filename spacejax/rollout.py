@@ -53,7 +53,8 @@ class Metrics(NamedTuple):
     chattering: jax.Array  # (2,) total variation of tau per second [N m / s]
     lam_error_last: jax.Array  # (2,) mean |lam_hat - lam| over the last window
     lam_settling_time: jax.Array  # (2,) time after the joint's onset until |lam_hat - lam|
-    #                              stays below ``lam_band`` [s]; inf if it never does
+    #                              stays below ``lam_band`` [s]; inf if it never does,
+    #                              NaN for a joint that does not fail (not applicable)
     max_momentum: jax.Array  # () max |D[0,:] qd| [kg m^2/s]
     status: jax.Array  # () int: 0 ok, 1 non-finite, 2 bound exceeded
     t_fail: jax.Array  # () time of divergence [s], inf if none
@@ -234,7 +235,7 @@ def _finish(acc: _Acc, t_final, t_post, t_last, dt, fault) -> Metrics:
     t_onset = jnp.asarray(fault.t_fault, dtype)
     faulty = jnp.asarray(fault.lam) < 1
     never_settled = acc.last_out >= t_final - 1.5 * dt
-    settle = jnp.where(faulty, jnp.maximum(acc.last_out + dt - t_onset, 0.0), 0.0)
+    settle = jnp.where(faulty, jnp.maximum(acc.last_out + dt - t_onset, 0.0), jnp.nan)
     settle = jnp.where(faulty & never_settled, jnp.inf, settle)
     return Metrics(
         rms_error=bad(jnp.sqrt(acc.sse / t_final)),

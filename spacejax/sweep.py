@@ -35,10 +35,10 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from ._pytree import check_field, is_concrete, pytree_dataclass
-from .controllers import SMFTCGains, ctc, paper_gains, smftc
+from .controllers import SMFTCGains, ctc, smftc
 from .faults import FaultScenario
 from .params import RobotParams, paper_robot
-from .reference import SineReference, evaluate
+from .reference import SineReference
 from .rollout import OK, STATUS_NAMES, Metrics, PlantState, initial_state, n_steps_for, simulate
 
 try:  # JAX >= 0.6 exports shard_map at the top level
@@ -312,8 +312,12 @@ def _sample_one(key, dist: ScenarioDistribution, nominal: RobotParams):
     return robot, fault, reference, x0
 
 
+_SAMPLE_BLOCK = 512
+
+
 @jax.jit
-def _sample_batch(keys, dist, nominal):
+def _sample_batch(key, idx, dist, nominal):
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(idx)
     return jax.vmap(_sample_one, in_axes=(0, None, None))(keys, dist, nominal)
 
 
@@ -342,12 +346,17 @@ def sample_scenarios(key, n: int, dist: ScenarioDistribution | None = None, *, s
         raise ValueError(f"start = {start!r} is invalid: must be an integer >= 0")
     nominal = paper_robot() if nominal is None else nominal
     key = _as_key(key)
-    idx = np.arange(start, start + n)
-    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(idx, jnp.uint32))
     dtype = jnp.result_type(float)
     dist_a = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), dist)
     nom_a = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), nominal)
-    robot, fault, reference, x0 = jax.tree_util.tree_map(np.asarray, _sample_batch(keys, dist_a, nom_a))
+    idx = np.arange(start, start + n)
+    parts = []
+    for lo in range(0, n, _SAMPLE_BLOCK):  # fixed block shape: one compilation for any n
+        blk = np.arange(start + lo, start + lo + _SAMPLE_BLOCK)
+        out = jax.tree_util.tree_map(np.asarray, _sample_batch(key, jnp.asarray(blk, jnp.uint32),
+                                                                dist_a, nom_a))
+        parts.append(jax.tree_util.tree_map(lambda a: a[:min(_SAMPLE_BLOCK, n - lo)], out))
+    robot, fault, reference, x0 = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
     return Scenarios(robot=robot, fault=fault, reference=reference, x0=PlantState(*x0), index=idx)
 
 
@@ -530,15 +539,15 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
 
     bar = _Bar() if progress is True else (progress if callable(progress) else None)
     t0 = time.perf_counter()
-    first, _ = chunk_args(0)
-    compiled, fresh = _compiled_sweep(mesh, (first, ctrl_d, nom_d), n_steps=n_steps, dt=float(dt),
+    first = chunk_args(0)
+    compiled, fresh = _compiled_sweep(mesh, (first[0], ctrl_d, nom_d), n_steps=n_steps, dt=float(dt),
                                       window=window, lam_band=float(lam_band),
                                       bounds=tuple(float(b) for b in bounds))
     t_compiled = time.perf_counter()
     outs = []
     done = 0
     pending = None
-    args = (first, n if n_chunks == 1 else chunk)
+    args = first
     for c in range(n_chunks):
         out = compiled(args[0], ctrl_d, nom_d)
         nxt = chunk_args(c + 1) if c + 1 < n_chunks else None  # prepared while it runs
@@ -658,12 +667,13 @@ class SweepResult:
             cols[f"{k}_max"] = self.scalar(k)
         return cols
 
-    def to_rows(self) -> list[dict]:
-        """One dict per scenario (Python scalars) with the keys of :meth:`columns`."""
+    def to_rows(self, idx=None) -> list[dict]:
+        """One dict per scenario (Python scalars) with the keys of :meth:`columns`; all
+        scenarios, or those at positions ``idx`` in that order."""
         cols = self.columns()
-        names = list(cols)
+        idx = range(len(self)) if idx is None else [int(i) for i in np.atleast_1d(idx)]
         conv = lambda v: v.item() if hasattr(v, "item") else v
-        return [{k: conv(cols[k][i]) for k in names} for i in range(len(self))]
+        return [{k: conv(v[i]) for k, v in cols.items()} for i in idx]
 
     def write_csv(self, path) -> None:
         """Write :meth:`to_rows` as CSV (floats with full precision, inf as 'inf')."""
@@ -701,14 +711,6 @@ class SweepResult:
             v = self.scalar(k)
             out[k] = _stats(np.where(ok, v, np.inf))
         return out
-
-    def row(self, i: int) -> dict:
-        return self.to_rows_subset([i])[0]
-
-    def to_rows_subset(self, idx) -> list[dict]:
-        cols = self.columns()
-        conv = lambda v: v.item() if hasattr(v, "item") else v
-        return [{k: conv(cols[k][int(i)]) for k in cols} for i in idx]
 
 
 def resimulate(scenarios: Scenarios, idx, controller, *, t_final=30.0, dt=1e-3, nominal=None,
@@ -822,89 +824,61 @@ def envelope_grid(kind: str = "lam", x=None, y=None, *, t_fault=(10.0, 15.0), jo
 
 
 # --------------------------------------------------------------------------------------
-# figures  (TODO: move to plots -- spacejax/plots.py did not exist when this was written)
+# figures (drawn with spacejax.plots)
 # --------------------------------------------------------------------------------------
 
-def _figure(nrows, ncols, size):  # TODO: move to plots
+_HIST_LABELS = {"rms_error_post": "post-fault RMS error, worse joint [rad]",
+                "max_tau": "max |\u03c4|, worse joint [N m]",
+                "lam_error_last": "|\u03bb\u0302 - \u03bb|, last window, worse joint [-]"}
+
+
+def figure_histograms(result: SweepResult):
+    """Histograms of post-fault RMS error, max torque and lam_hat error (diverged scenarios
+    are left out and counted in the legends)."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=size, layout="constrained")
-    axes = fig.subplots(nrows, ncols, squeeze=False)
-    return fig, axes
+    from . import plots
+
+    fig = Figure(figsize=(5.0 * len(SUMMARY_KEYS), 4.0), layout="constrained")
+    axes = fig.subplots(1, len(SUMMARY_KEYS), squeeze=False)[0]
+    name = result.config.get("controller", "sweep")
+    for ax, k in zip(axes, SUMMARY_KEYS):
+        v = np.where(result.diverged, np.inf, result.scalar(k))
+        fin = v[np.isfinite(v) & (v > 0)]
+        log_x = bool(fin.size) and fin.max() > 20 * fin.min()
+        plots.plot_histograms({name: v}, ax=ax, bins=40, log_x=log_x, xlabel=_HIST_LABELS[k],
+                              ylabel="scenarios")
+    fig.suptitle(f"{name}: {len(result)} scenarios, {int(result.diverged.sum())} diverged, "
+                 f"success {100 * float(result.success.mean()):.1f} %")
+    return fig
 
 
-def _fig_histograms(result: SweepResult, path):  # TODO: move to plots
-    labels = {"rms_error_post": ("post-fault RMS error, max joint [rad]", True),
-              "max_tau": ("max |tau|, max joint [N m]", True),
-              "lam_error_last": ("|lam_hat - lam|, last window, max joint", True)}
-    fig, axes = _figure(1, len(SUMMARY_KEYS), (4.2 * len(SUMMARY_KEYS), 3.4))
-    ok = ~result.diverged
-    for ax, k in zip(axes[0], SUMMARY_KEYS):
-        v = result.scalar(k)
-        v = v[ok & np.isfinite(v)]
-        label, logx = labels[k]
-        pos = v[v > 0]
-        if pos.size and logx and pos.max() > 10 * pos.min():
-            bins = np.geomspace(pos.min(), pos.max(), 40)
-            ax.hist(pos, bins=bins, color="C0")
-            ax.set_xscale("log")
-        elif v.size:
-            ax.hist(v, bins=40, color="C0")
-        ax.set_xlabel(label)
-        ax.set_ylabel("scenarios")
-        n_bad = int(result.diverged.sum())
-        ax.set_title(f"{result.config['controller']}: n = {v.size}"
-                     + (f" ({n_bad} diverged not shown)" if n_bad else ""), fontsize=9)
-    fig.savefig(path, dpi=110)
+def figure_envelope(env: EnvelopeGrid, key: str = "rms_error_last"):
+    """One heatmap per controller of ``key`` over the grid; failed cells marked x."""
+    from matplotlib.figure import Figure
 
+    from . import plots
 
-def _fig_envelope(env: EnvelopeGrid, path):  # TODO: move to plots
     names = list(env.results)
-    fig, axes = _figure(1, len(names), (4.0 * len(names), 3.6))
-    import matplotlib.colors as mcolors
-
-    for ax, name in zip(axes[0], names):
-        Z = env.grid(name, "rms_error_last")
-        Zp = np.where(np.isfinite(Z), np.maximum(Z, 1e-6), np.nan)
-        m = ax.pcolormesh(env.x, env.y, Zp, shading="nearest", cmap="viridis",
-                          norm=mcolors.LogNorm(vmin=1e-5, vmax=1.0))
+    fig = Figure(figsize=(5.2 * len(names), 4.8), layout="constrained")
+    axes = fig.subplots(1, len(names), squeeze=False)[0]
+    for ax, name in zip(axes, names):
+        Z = env.grid(name, key)
         S = env.grid(name, "success")
-        for (iy, ix), s in np.ndenumerate(S):
-            ax.text(env.x[ix], env.y[iy], "" if s else ("x" if np.isfinite(Z[iy, ix]) else "D"),
-                    ha="center", va="center", color="w", fontsize=7)
-        ax.set_xlabel(env.x_name)
-        ax.set_ylabel(env.y_name)
-        ax.set_title(f"{name}: success {100 * S.mean():.0f} %", fontsize=9)
-        fig.colorbar(m, ax=ax, label="RMS error, last window [rad]")
-    fig.suptitle("x: RMS >= 1e-2 rad, D: diverged", fontsize=8)
-    fig.savefig(path, dpi=110)
+        plots.plot_heatmap(env.x, env.y, Z, ax=ax, log=True, vmin=1e-5, vmax=1.0,
+                           xlabel=env.x_name, ylabel=env.y_name,
+                           zlabel=f"{key} [rad] (worse joint)",
+                           title=f"{name}: success {100 * S.mean():.0f} % (x: failed)")
+        iy, ix = np.nonzero(~S)
+        ax.plot(env.x[ix], env.y[iy], "x", color="r", ms=6, ls="none")
+    return fig
 
 
-def _fig_trajectory(traj, title, path):  # TODO: move to plots (plot_trajectory)
-    fig, axes = _figure(2, 2, (10, 6))
-    t = np.asarray(traj.t)
-    panels = [(axes[0, 0], np.abs(np.asarray(traj.e)), "|e| [rad]", True),
-              (axes[0, 1], np.asarray(traj.tau), "tau [N m]", False),
-              (axes[1, 0], np.asarray(traj.S), "S [rad/s]", False)]
-    for ax, y, label, logy in panels:
-        for j in range(2):
-            ax.plot(t, np.maximum(y[:, j], 1e-12) if logy else y[:, j], lw=0.8,
-                    label=f"joint {j + 1}")
-        ax.set_ylabel(label)
-        if logy:
-            ax.set_yscale("log")
-    ax = axes[1, 1]
-    for j in range(2):
-        ax.plot(t, np.asarray(traj.lam)[:, j], f"C{j}--", lw=0.8, label=f"lam{j + 1}")
-        ax.plot(t, np.asarray(traj.lam_hat)[:, j], f"C{j}", lw=0.8, label=f"lam_hat{j + 1}")
-    ax.set_ylabel("gain")
-    for ax in axes.ravel():
-        ax.set_xlabel("t [s]")
-        ax.legend(fontsize=7)
-        if math.isfinite(float(traj.t_fail)):
-            ax.axvline(float(traj.t_fail), color="r", lw=0.8)
-    fig.suptitle(title, fontsize=9)
-    fig.savefig(path, dpi=110)
+def figure_worst(traj, scenario: dict, title: str):
+    """Full trajectory of one (worst-case) scenario."""
+    from . import plots
+
+    return plots.plot_trajectory(traj, fault=scenario["fault"], title=title)
 
 
 # --------------------------------------------------------------------------------------
@@ -995,7 +969,8 @@ def _jsonable(x):
     return x
 
 
-def _print_summary(res: SweepResult, worst_rows, key, out=sys.stdout):
+def _print_summary(res: SweepResult, worst_rows, key, out=None):
+    out = sys.stdout if out is None else out
     s = res.summary()
     t = res.timing
     print(f"{res.config['controller']}: {s['n']} scenarios, success {s['n_success']}/{s['n']} "
@@ -1048,10 +1023,10 @@ def main(argv=None) -> int:
         if os.path.isdir(out) and os.listdir(out) and not a.force:
             raise ValueError(f"--out {out}: directory exists and is not empty (use --force)")
     except _UsageError as e:
-        print(f"python -m spacejax.sweep: error: {e}", file=sys.stderr)
+        print(f"spacejax.sweep: error: {e}", file=sys.stderr)
         return 2
     except ValueError as e:
-        print(f"python -m spacejax.sweep: error: {e}", file=sys.stderr)
+        print(f"spacejax.sweep: error: {e}", file=sys.stderr)
         return 2
     except SystemExit as e:  # --help
         return int(e.code or 0)
@@ -1063,12 +1038,14 @@ def main(argv=None) -> int:
     res = run_sweep(scenarios, controller, t_final=a.t_final, dt=a.dt, chunk_size=a.chunk_size,
                     progress=not a.quiet, dtype=a.dtype)
     res.write_csv(os.path.join(out, "scenarios.csv"))
+    from .plots import save_figure
+
     figures = {}
-    _fig_histograms(res, os.path.join(out, "histograms.png"))
+    save_figure(figure_histograms(res), os.path.join(out, "histograms.png"))
     figures["histograms"] = "histograms.png"
 
     worst = res.worst(a.worst, a.worst_key)
-    worst_rows = res.to_rows_subset(worst)
+    worst_rows = res.to_rows(worst)
     worst_info = []
     if len(worst):
         n_steps = n_steps_for(a.t_final, a.dt)
@@ -1085,15 +1062,17 @@ def main(argv=None) -> int:
                                "resim_t_fail": float(tr.t_fail)})
         np.savez_compressed(os.path.join(out, "worst_trajectories.npz"), **npz)
         r0 = worst_rows[0]
-        _fig_trajectory(trajs[0], f"worst by {a.worst_key}: scenario #{r0['index']} "
-                        f"({r0['status_name']}), lam ({r0['lam_1']:.2f}, {r0['lam_2']:.2f}), "
-                        f"t_fault ({r0['t_fault_1']:.1f}, {r0['t_fault_2']:.1f}) s, ramp "
-                        f"({r0['ramp_1']:.1f}, {r0['ramp_2']:.1f}) s", os.path.join(out, "worst.png"))
+        title = (f"worst by {a.worst_key}: scenario #{r0['index']} ({r0['status_name']}), "
+                 f"lam ({r0['lam_1']:.2f}, {r0['lam_2']:.2f}), t_fault ({r0['t_fault_1']:.1f}, "
+                 f"{r0['t_fault_2']:.1f}) s, ramp ({r0['ramp_1']:.1f}, {r0['ramp_2']:.1f}) s, "
+                 f"m2 {r0['m2']:.2f} kg")
+        save_figure(figure_worst(trajs[0], res.scenarios.get(int(worst[0])), title),
+                    os.path.join(out, "worst.png"))
         figures["worst"] = "worst.png"
 
     grid = None
     if a.grid:
-        lam_axis = np.linspace(0.1, 1.0, a.grid_size) if a.grid_size > 1 else np.array([0.1])
+        lam_axis = np.linspace(0.1, 1.0, a.grid_size)
         t1, t2 = min(10.0, a.t_final / 3), min(15.0, a.t_final / 2)
         env = envelope_grid("lam", lam_axis, lam_axis, t_fault=(t1, t2), gains=gains,
                             t_final=a.t_final, dt=a.dt, chunk_size=a.chunk_size,
@@ -1104,7 +1083,7 @@ def main(argv=None) -> int:
                             **{f"{n}_success": env.grid(n) for n in env.results},
                             **{f"{n}_rms_error_last": env.grid(n, "rms_error_last")
                                for n in env.results})
-        _fig_envelope(env, os.path.join(out, "envelope.png"))
+        save_figure(figure_envelope(env), os.path.join(out, "envelope.png"))
         figures["envelope"] = "envelope.png"
 
     summary = {"config": {**res.config, "n": a.n, "seed": a.seed, "gains": (
