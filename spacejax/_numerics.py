@@ -19,6 +19,8 @@ import numpy as np
 _PIO2_1 = 1.5707963267341256e+00  # first 33 bits of pi/2
 _PIO2_2 = 6.0771005065061922e-11  # next 33 bits
 _PIO2_3 = 2.0222662487959506e-21  # remainder
+# float32: pi/2 split so that n * part is exact in 24-bit arithmetic for |n| < 2^15
+_PIO2_F = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
 
 
 def _fact(n):
@@ -40,10 +42,15 @@ def _horner(coeffs, x):
 
 
 def sincos(x):
-    """(sin x, cos x) from multiply-adds; exact to a few ulp for |x| < 1e5."""
+    """(sin x, cos x) from multiply-adds.
+
+    float64: within a few ulp of jnp.sin/cos for |x| < 1e5; float32: within ~1e-7 absolute
+    for |x| < 1e3 (angles here are tens of radians at most).
+    """
     x = jnp.asarray(x)
     n = jnp.round(x * (2.0 / np.pi))
-    r = ((x - n * _PIO2_1) - n * _PIO2_2) - n * _PIO2_3
+    p1, p2, p3 = (_PIO2_1, _PIO2_2, _PIO2_3) if x.dtype == jnp.float64 else _PIO2_F
+    r = ((x - n * p1) - n * p2) - n * p3
     r2 = r * r
     s = r * _horner(_SIN, r2)
     c = _horner(_COS, r2)

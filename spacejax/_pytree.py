@@ -61,6 +61,8 @@ def check_field(owner: str, name: str, value, rule: str, ok) -> None:
     """
     if not is_concrete(value):
         return
+    if value is None or isinstance(value, (bool, np.bool_, str)):
+        raise ValueError(f"{owner}.{name} must be a real number or array, got {value!r}")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
