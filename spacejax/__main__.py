@@ -1,0 +1,77 @@
+"""``python -m spacejax``: list the command-line tools and where the documentation is."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+from . import __version__
+
+PROG = "spacejax"
+
+COMMANDS = (
+    ("python -m spacejax.paper --out DIR", "spacejax.paper",
+     "reproduce Section 5 (cases 5.1, 5.2): Figures 2-7 analogues and a metrics table"),
+    ("python -m spacejax.sweep --out DIR", "spacejax.sweep",
+     "Monte-Carlo fault sweep of a controller: scenarios.csv, summary.json, figures"),
+    ("python -m tuning.optimize --out DIR", "tuning.optimize",
+     "gradient-based SMFTC gain tuning: tuned_gains.json, report.md, figures"),
+)
+
+DOCS = (
+    ("README.md", "overview and set-up"),
+    ("examples/quickstart.ipynb", "a guided tour: simulate, plot, vmap, gradients"),
+    ("docs/api.md", "every public name, with shapes, units and examples"),
+    ("docs/model.md", "the dynamics, assumptions and the paper's misprints"),
+    ("docs/controllers.md", "SMFTC and CTC, projection, smoothing, discretisation"),
+    ("docs/paper_reproduction.md", "python -m spacejax.paper and its results"),
+    ("docs/sweeps.md", "python -m spacejax.sweep and spacejax.sweep"),
+    ("docs/scaling.md", "several devices and hosts"),
+    ("docs/tuning.md", "python -m tuning.optimize and the tuning package"),
+)
+_CHECKOUT = Path(__file__).resolve().parent.parent  # the repository, for an editable install
+
+
+def _available(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ImportError:  # the parent package is missing
+        return False
+
+
+def _docs():
+    """The documentation files; in a source checkout only those that exist."""
+    if not (_CHECKOUT / "docs").is_dir():
+        return DOCS
+    return tuple(d for d in DOCS if (_CHECKOUT / d[0]).exists())
+
+
+def usage() -> str:
+    width = max(len(c) for c, _, _ in COMMANDS)
+    lines = [f"spacejax {__version__}: free-floating space robot with actuator faults, SMFTC "
+             "and CTC, in JAX.", "", "commands (each takes --help):"]
+    for cmd, module, what in COMMANDS:
+        note = "" if _available(module) else " [not installed in this checkout yet]"
+        lines.append(f"  {cmd:<{width}}  {what}{note}")
+    docs = _docs()
+    dwidth = max(len(p) for p, _ in docs)
+    lines += ["", "documentation (paths in the source repository):"]
+    lines += [f"  {path:<{dwidth}}  {what}" for path, what in docs]
+    lines += ["", "Python: import spacejax as sj; help(sj.simulate)"]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """Print the commands and documentation; returns the exit status (2 for unknown arguments)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] not in ("-h", "--help"):
+        print(f"{PROG}: error: unknown argument {argv[0]!r} (python -m {PROG} takes none; "
+              f"the commands are listed by python -m {PROG})", file=sys.stderr)
+        return 2
+    print(usage())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
