@@ -369,7 +369,10 @@ def simulate(robot: RobotParams, controller, fault: FaultScenario | None = None,
     fault = no_fault() if fault is None else fault
     reference = paper_reference() if reference is None else reference
     model = robot if model is None else model
-    dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
+    try:
+        dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
+    except TypeError:
+        raise ValueError(f"dtype = {dtype!r} is invalid: must be a float dtype") from None
     if not jnp.issubdtype(dtype, jnp.floating):
         raise ValueError(f"dtype = {dtype!r} is invalid: must be a float dtype")
     robot, model, controller, fault, reference = _cast((robot, model, controller, fault, reference), dtype)
