@@ -25,6 +25,8 @@ import dataclasses
 import json
 import math
 import os
+import platform
+import re
 import sys
 import time
 from typing import Callable, NamedTuple
@@ -169,8 +171,8 @@ class ScenarioDistribution:
                 _bad(lo, a, f"<= {hi} = {float(b)!r}")
 
     def __repr__(self):
-        parts = [f"{f.name}={_fmt(getattr(self, f.name)) if _concrete(getattr(self, f.name)) else '<traced>'}"
-                 for f in dataclasses.fields(self)]
+        show = lambda v: _fmt(v) if _concrete(v) else "<traced>"
+        parts = [f"{f.name}={show(getattr(self, f.name))}" for f in dataclasses.fields(self)]
         return "ScenarioDistribution(" + ", ".join(parts) + ")"
 
     def to_dict(self) -> dict:
@@ -387,7 +389,8 @@ def load_gains(path) -> SMFTCGains:
     except OSError as e:
         raise ValueError(f"gains file {path!s}: cannot read ({e.strerror})") from None
     except json.JSONDecodeError as e:
-        raise ValueError(f"gains file {path!s}: not valid JSON ({e.msg} at line {e.lineno})") from None
+        raise ValueError(f"gains file {path!s}: not valid JSON ({e.msg} at line "
+                         f"{e.lineno})") from None
     if isinstance(data, dict) and isinstance(data.get("gains"), dict):
         data = data["gains"]
     names = [f.name for f in dataclasses.fields(SMFTCGains)]
@@ -427,7 +430,8 @@ def _compiled_sweep(mesh, args, *, n_steps, dt, window, lam_band, bounds):
     """AOT-compiled jit(shard_map(vmap(simulate))) for these argument shapes (cached)."""
     leaves, treedef = jax.tree_util.tree_flatten(args)
     key = (tuple(d.id for d in mesh.devices.flat), treedef,
-           tuple((np.shape(x), str(x.dtype)) for x in leaves), n_steps, dt, window, lam_band, bounds)
+           tuple((np.shape(x), str(x.dtype)) for x in leaves), n_steps, dt, window, lam_band,
+           bounds)
     hit = _COMPILED.get(key)
     if hit is not None:
         return hit, False
@@ -452,7 +456,8 @@ def _compiled_sweep(mesh, args, *, n_steps, dt, window, lam_band, bounds):
 def _cast_float(tree, dtype):
     def c(a):
         a = np.asarray(a)
-        return a.astype(dtype) if np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer) else a
+        numeric = np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)
+        return a.astype(dtype) if numeric else a
 
     return jax.tree_util.tree_map(c, tree)
 
@@ -489,9 +494,9 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
       controller: an :func:`~spacejax.smftc` / :func:`~spacejax.ctc` object or a name in
         ``CONTROLLERS``.
       t_final, dt: horizon and step [s] (as in :func:`~spacejax.simulate`).
-      chunk_size: scenarios per compiled call; rounded up to a multiple of the device count
-        and capped at N (rounded likewise). The last chunk is padded (with copies of the last
-        scenario) and the padding dropped, so one compilation serves all chunks.
+      chunk_size: scenarios per compiled call; capped at N, then rounded up to a multiple of
+        the device count with at least 2 per device. The last chunk is padded (with copies
+        of the last scenario) and the padding dropped, so one compilation serves all chunks.
       nominal: the model the controller believes (default paper_robot()); the plant is each
         scenario's robot.
       progress: True for a progress line on stderr, or ``callback(done, total, elapsed_s)``.
@@ -500,7 +505,9 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
       window, lam_band, bounds: passed to simulate().
       success_tol: success = status ok and max over joints of rms_error_last < success_tol.
 
-    Results do not depend on ``chunk_size`` or the number of devices.
+    Results do not depend on ``chunk_size`` (bit for bit) or on the number of devices (to
+    rounding: XLA compiles the multi-device program slightly differently, about 1e-16
+    relative in float64 and 1e-7 in float32).
     """
     if not isinstance(scenarios, Scenarios):
         raise ValueError(f"scenarios = {scenarios!r} is invalid: must be Scenarios")
@@ -518,7 +525,8 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
     n_dev = len(devices)
     mesh = Mesh(np.array(devices), ("batch",))
     n = len(scenarios)
-    per_dev = -(-min(int(chunk_size), n) // n_dev)
+    # at least 2 per device: XLA compiles a batch of one differently (last-bit changes)
+    per_dev = max(2, -(-min(int(chunk_size), n) // n_dev))
     chunk = per_dev * n_dev
     n_chunks = -(-n // chunk)
 
@@ -540,8 +548,8 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
     bar = _Bar() if progress is True else (progress if callable(progress) else None)
     t0 = time.perf_counter()
     first = chunk_args(0)
-    compiled, fresh = _compiled_sweep(mesh, (first[0], ctrl_d, nom_d), n_steps=n_steps, dt=float(dt),
-                                      window=window, lam_band=float(lam_band),
+    compiled, fresh = _compiled_sweep(mesh, (first[0], ctrl_d, nom_d), n_steps=n_steps,
+                                      dt=float(dt), window=window, lam_band=float(lam_band),
                                       bounds=tuple(float(b) for b in bounds))
     t_compiled = time.perf_counter()
     outs = []
@@ -587,11 +595,12 @@ def _collect(out, n_real):
 
 
 def _scalar(a):
-    """Max over joints of a per-scenario (N,) or (N, 2) metric; NaN counts as inf."""
+    """Worse joint of a per-scenario (N,) or (N, 2) metric. NaN means "not applicable"
+    (e.g. lam_settling_time of a healthy joint): ignored unless both joints are NaN."""
     a = np.asarray(a, dtype=float)
     if a.ndim == 2:
-        a = np.where(np.isnan(a), np.inf, a).max(axis=1)
-    return np.where(np.isnan(a), np.inf, a)
+        a = np.fmax.reduce(a, axis=1)
+    return a
 
 
 def _stats(v):
@@ -645,9 +654,11 @@ class SweepResult:
         return (~self.diverged) & (last < self.config.get("success_tol", SUCCESS_TOL))
 
     def scalar(self, key: str) -> np.ndarray:
-        """Metric ``key`` per scenario, max over the joints for per-joint metrics; NaN -> inf."""
+        """Metric ``key`` per scenario, the worse joint for per-joint metrics (NaN, "not
+        applicable", only where both joints are NaN)."""
         if key not in Metrics._fields:
-            raise ValueError(f"key = {key!r} is invalid: must be one of {', '.join(Metrics._fields)}")
+            raise ValueError(f"key = {key!r} is invalid: must be one of "
+                             f"{', '.join(Metrics._fields)}")
         return _scalar(getattr(self.metrics, key))
 
     def columns(self) -> dict:
@@ -685,13 +696,13 @@ class SweepResult:
                 w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
 
     def worst(self, k: int = 5, key: str = "rms_error_post") -> np.ndarray:
-        """Positions of the ``k`` worst scenarios by ``key`` (max over joints), worst first.
-
-        Diverged scenarios (inf/NaN) rank worst, earlier divergence first; ties keep order.
-        """
+        """Positions of the ``k`` worst scenarios, worst first: diverged ones (earliest
+        ``t_fail`` first), then by ``key`` (worse joint) descending, NaN last; ties keep
+        their order."""
         v = self.scalar(key)
+        rank = np.where(np.isnan(v), -np.inf, v)
         t_fail = np.asarray(self.metrics.t_fail, dtype=float)
-        order = np.lexsort((np.arange(len(v)), t_fail, -v))
+        order = np.lexsort((np.arange(len(v)), -rank, t_fail, ~self.diverged))
         return order[:max(0, int(k))]
 
     def summary(self) -> dict:
@@ -742,6 +753,7 @@ class EnvelopeGrid:
     x_name: str
     y_name: str
     results: dict
+    info: dict = dataclasses.field(default_factory=dict)
 
     def grid(self, controller: str, key: str = "success") -> np.ndarray:
         """(len(y), len(x)) array of ``key`` ("success", "status" or a metric, max over
@@ -759,7 +771,8 @@ class EnvelopeGrid:
         return {name: float(r.success.mean()) for name, r in self.results.items()}
 
     def to_dict(self) -> dict:
-        return {"kind": self.kind, "x_name": self.x_name, "y_name": self.y_name,
+        return {"kind": self.kind, **_jsonable(self.info), "x_name": self.x_name,
+                "y_name": self.y_name,
                 "x": [float(v) for v in self.x], "y": [float(v) for v in self.y],
                 "success_rate": self.success_rate(),
                 "success": {n: self.grid(n).astype(int).tolist() for n in self.results}}
@@ -792,6 +805,8 @@ def envelope_grid(kind: str = "lam", x=None, y=None, *, t_fault=(10.0, 15.0), jo
         lam = np.stack([X.ravel(), Y.ravel()], axis=1)
         tf = np.broadcast_to(np.asarray(t_fault, float), lam.shape)
         names = ("lam1", "lam2")
+        info = {"t_fault": [float(v) for v in np.broadcast_to(np.asarray(t_fault, float), (2,))],
+                "ramp": float(ramp)}
     elif kind == "onset":
         if joint not in (1, 2):
             raise ValueError(f"joint = {joint!r} is invalid: must be 1 or 2")
@@ -804,6 +819,7 @@ def envelope_grid(kind: str = "lam", x=None, y=None, *, t_fault=(10.0, 15.0), jo
         lam[:, joint - 1] = X.ravel()
         tf[:, joint - 1] = Y.ravel()
         names = (f"lam{joint}", f"t_fault{joint} [s]")
+        info = {"joint": int(joint), "ramp": float(ramp)}
     else:
         raise ValueError(f"kind = {kind!r} is invalid: must be 'lam' or 'onset'")
     if x.ndim != 1 or y.ndim != 1 or not x.size or not y.size:
@@ -820,7 +836,8 @@ def envelope_grid(kind: str = "lam", x=None, y=None, *, t_fault=(10.0, 15.0), jo
         ctrl = make_controller(name, gains if name.startswith("smftc") else None)
         results[name] = run_sweep(sc, ctrl, t_final=t_final, dt=dt, chunk_size=chunk_size,
                                   nominal=nominal, progress=progress, devices=devices, dtype=dtype)
-    return EnvelopeGrid(kind=kind, x=x, y=y, x_name=names[0], y_name=names[1], results=results)
+    return EnvelopeGrid(kind=kind, x=x, y=y, x_name=names[0], y_name=names[1], results=results,
+                        info=info)
 
 
 # --------------------------------------------------------------------------------------
@@ -871,6 +888,10 @@ def figure_envelope(env: EnvelopeGrid, key: str = "rms_error_last"):
                            title=f"{name}: success {100 * S.mean():.0f} % (x: failed)")
         iy, ix = np.nonzero(~S)
         ax.plot(env.x[ix], env.y[iy], "x", color="r", ms=6, ls="none")
+    what = (f"both joints fail at t = {tuple(env.info['t_fault'])} s" if "t_fault" in env.info
+            else f"joint {env.info.get('joint')} fails")
+    fig.suptitle(f"fault-tolerance envelope ({what}, ramp {env.info.get('ramp', 0.0):g} s); "
+                 f"success: no divergence and last-window RMS < {SUCCESS_TOL:g} rad")
     return fig
 
 
@@ -885,6 +906,33 @@ def figure_worst(traj, scenario: dict, title: str):
 # CLI
 # --------------------------------------------------------------------------------------
 
+#: XLA:CPU flag for FMA-free code on x86 (AVX without FMA/AVX2). The rollout's hard-sign
+#: sliding mode amplifies last-bit differences, and whether XLA contracts a*b + c into an FMA
+#: depends on its fusion decisions, which change with batch shape and device count; without
+#: FMA, sweeps are bit-for-bit independent of chunk size, device count and of one-by-one
+#: simulate() calls (measured on this project's CPU; roughly 0-20 % slower).
+REPRODUCIBLE_XLA_FLAG = "--xla_cpu_max_isa=AVX"
+
+
+def _request_reproducible_cpu() -> str:
+    """Add REPRODUCIBLE_XLA_FLAG to XLA_FLAGS if that can still take effect; returns a note
+    for summary.json ("fma-free", "user XLA_FLAGS", or why not)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_max_isa" in flags:
+        return "user XLA_FLAGS"
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return "not x86: flag not applied"
+    try:
+        from jax._src import xla_bridge
+
+        if xla_bridge.backends_are_initialized():
+            return "JAX already initialised: flag not applied"
+    except Exception:  # pragma: no cover - private API moved
+        return "unknown JAX state: flag not applied"
+    os.environ["XLA_FLAGS"] = (flags + " " + REPRODUCIBLE_XLA_FLAG).strip()
+    return "fma-free"
+
+
 class _UsageError(Exception):
     pass
 
@@ -892,6 +940,15 @@ class _UsageError(Exception):
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
         raise _UsageError(message)
+
+
+#: ScenarioDistribution field -> CLI option
+_DIST_FLAGS = {"p_fail": "--p-fail", "p_joint1": "--p-joint1", "onset_min": "--onset-min",
+               "onset_max": "--onset-max", "lam_min": "--lam-min", "lam_max": "--lam-max",
+               "p_ramp": "--p-ramp", "ramp_min": "--ramp-min", "ramp_max": "--ramp-max",
+               "dq0_max": "--dq0", "dqd0_max": "--dqd0", "amp_min": "--amp-min",
+               "amp_max": "--amp-max", "omega_min": "--omega-min", "omega_max": "--omega-max",
+               "m_rel": "--payload", "J_rel": "--payload"}
 
 
 def _parser():
@@ -916,18 +973,20 @@ def _parser():
                    help="also compute the (lam1, lam2) envelope of smftc, smftc-literal, ctc")
     p.add_argument("--grid-size", type=int, default=10, help="grid cells per axis (default 10)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--allow-fma", action="store_true",
+                   help=f"do not add {REPRODUCIBLE_XLA_FLAG} to XLA_FLAGS (a little faster on "
+                        f"CPU, but results then change in the last bits, amplified by the "
+                        f"sliding mode, with chunking and device count)")
     d = ScenarioDistribution()
     g = p.add_argument_group("scenario distribution")
     g.add_argument("--p-fail", help=f"P(0, 1, 2 joints fail), e.g. 0.1,0.4,0.5 (default "
                                     f"{','.join(str(float(v)) for v in d.p_fail)})")
-    opt = [("--p-joint1", "p_joint1"), ("--onset-min", "onset_min"), ("--onset-max", "onset_max"),
-           ("--lam-min", "lam_min"), ("--lam-max", "lam_max"), ("--p-ramp", "p_ramp"),
-           ("--ramp-min", "ramp_min"), ("--ramp-max", "ramp_max"), ("--dq0", "dq0_max"),
-           ("--dqd0", "dqd0_max"), ("--amp-min", "amp_min"), ("--amp-max", "amp_max"),
-           ("--omega-min", "omega_min"), ("--omega-max", "omega_max")]
-    for flag, field in opt:
+    for field, flag in _DIST_FLAGS.items():
+        if field in ("p_fail", "m_rel", "J_rel"):
+            continue
         g.add_argument(flag, dest=field, type=float, default=None,
-                       help=f"ScenarioDistribution.{field} (default {float(getattr(d, field)):.4g})")
+                       help=f"ScenarioDistribution.{field} "
+                            f"(default {float(getattr(d, field)):.4g})")
     g.add_argument("--payload", type=float, default=None,
                    help="relative +- uncertainty of m2 and J2 (default 0.2)")
     return p
@@ -969,7 +1028,7 @@ def _jsonable(x):
     return x
 
 
-def _print_summary(res: SweepResult, worst_rows, key, out=None):
+def _print_summary(res: SweepResult, worst, key, out=None):
     out = sys.stdout if out is None else out
     s = res.summary()
     t = res.timing
@@ -984,11 +1043,13 @@ def _print_summary(res: SweepResult, worst_rows, key, out=None):
     print(f"  {t['scenarios_per_s']:.1f} scenarios/s, {t['scenario_steps_per_s']:.3g} "
           f"scenario-steps/s on {res.config['n_devices']} device(s) ({res.config['dtype']}); "
           f"compile {t['compile_s']:.1f} s, run {t['run_s']:.1f} s", file=out)
-    if worst_rows:
-        print(f"worst {len(worst_rows)} by {key}:", file=out)
-        for r in worst_rows:
-            print(f"  #{r['index']}: {key} {r[key + '_max'] if key + '_max' in r else r.get(key):.3g}"
-                  f"  status {r['status_name']}  lam ({r['lam_1']:.2f}, {r['lam_2']:.2f})  "
+    if len(worst):
+        v = res.scalar(key)
+        print(f"worst {len(worst)} by {key} (worse joint):", file=out)
+        for i, r in zip(worst, res.to_rows(worst)):
+            print(f"  #{r['index']}: {key} {v[i]:.3g}  status {r['status_name']}"
+                  + (f" at {r['t_fail']:.2f} s" if math.isfinite(r["t_fail"]) else "")
+                  + f"  lam ({r['lam_1']:.2f}, {r['lam_2']:.2f})  "
                   f"t_fault ({r['t_fault_1']:.1f}, {r['t_fault_2']:.1f})  ramp ({r['ramp_1']:.1f}, "
                   f"{r['ramp_2']:.1f})  m2 {r['m2']:.2f}  J2 {r['J2']:.2f}", file=out)
 
@@ -1011,8 +1072,16 @@ def main(argv=None) -> int:
         try:
             n_steps_for(a.t_final, a.dt)
         except ValueError as e:
-            raise ValueError(str(e).replace("t_final =", "--t-final").replace("dt =", "--dt")) from None
-        dist = _distribution(a)
+            msg = str(e).replace("t_final =", "--t-final").replace("dt =", "--dt")
+            raise ValueError(msg) from None
+        try:
+            dist = _distribution(a)
+        except ValueError as e:  # name the option, keep the field and rule
+            msg = str(e)
+            for field, flag in _DIST_FLAGS.items():
+                msg = re.sub(rf"\bScenarioDistribution\.{field}\b",
+                             f"{flag} (ScenarioDistribution.{field})", msg, count=1)
+            raise ValueError(msg) from None
         gains = load_gains(a.gains) if a.gains is not None else None
         if gains is not None and a.controller == "ctc":
             raise ValueError("--gains applies only to --controller smftc or smftc-literal")
@@ -1031,7 +1100,11 @@ def main(argv=None) -> int:
     except SystemExit as e:  # --help
         return int(e.code or 0)
 
+    cpu_mode = "fma allowed" if a.allow_fma else _request_reproducible_cpu()
     jax.config.update("jax_enable_x64", True)  # sample in float64; the rollout uses --dtype
+    if float(dist.onset_max) >= a.t_final:
+        print(f"spacejax.sweep: note: fault onsets up to {float(dist.onset_max):g} s reach past "
+              f"--t-final {a.t_final:g} s; those faults never start", file=sys.stderr)
     os.makedirs(out, exist_ok=True)
     t0 = time.perf_counter()
     scenarios = sample_scenarios(a.seed, a.n, dist)
@@ -1078,7 +1151,6 @@ def main(argv=None) -> int:
                             t_final=a.t_final, dt=a.dt, chunk_size=a.chunk_size,
                             progress=not a.quiet, dtype=a.dtype)
         grid = env.to_dict()
-        grid["t_fault"] = [t1, t2]
         np.savez_compressed(os.path.join(out, "envelope.npz"), x=env.x, y=env.y,
                             **{f"{n}_success": env.grid(n) for n in env.results},
                             **{f"{n}_rms_error_last": env.grid(n, "rms_error_last")
@@ -1086,16 +1158,21 @@ def main(argv=None) -> int:
         save_figure(figure_envelope(env), os.path.join(out, "envelope.png"))
         figures["envelope"] = "envelope.png"
 
-    summary = {"config": {**res.config, "n": a.n, "seed": a.seed, "gains": (
-        {f.name: float(getattr(controller.gains, f.name)) for f in dataclasses.fields(SMFTCGains)}
-        if hasattr(controller, "gains") else None), "distribution": dist.to_dict()},
-        "summary": res.summary(), "timing": {**res.timing, "wall_s": time.perf_counter() - t0},
-        "worst": {"key": a.worst_key, "cases": worst_info}, "figures": figures}
+    gains_used = None
+    if hasattr(controller, "gains"):
+        gains_used = {f.name: float(getattr(controller.gains, f.name))
+                      for f in dataclasses.fields(SMFTCGains)}
+    config = {**res.config, "n": a.n, "seed": a.seed, "cpu_codegen": cpu_mode,
+              "xla_flags": os.environ.get("XLA_FLAGS", ""), "gains": gains_used,
+              "distribution": dist.to_dict()}
+    summary = {"config": config, "summary": res.summary(),
+               "timing": {**res.timing, "wall_s": time.perf_counter() - t0},
+               "worst": {"key": a.worst_key, "cases": worst_info}, "figures": figures}
     if grid is not None:
         summary["envelope"] = grid
     with open(os.path.join(out, "summary.json"), "w") as fh:
         json.dump(_jsonable(summary), fh, indent=2)
-    _print_summary(res, worst_rows, a.worst_key)
+    _print_summary(res, worst, a.worst_key)
     print(f"wrote {out}/scenarios.csv, summary.json, " + ", ".join(figures.values())
           + (", worst_trajectories.npz" if len(worst) else "") + (", envelope.npz" if grid else ""))
     return 0

@@ -1,0 +1,355 @@
+"""Monte-Carlo sweeps: scenario sampling, chunked/sharded run_sweep, CLI.
+
+Horizons are short (2 s) and batches tiny; compiled sweeps are cached per chunk shape, so
+the tests reuse one shape (4 scenarios per chunk) wherever they can.
+"""
+
+import dataclasses
+import json
+import os
+import platform
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import spacejax as sj
+from spacejax import sweep as sw
+from spacejax.rollout import BOUND, NONFINITE, OK
+
+T, DT = 2.0, 4e-3  # 500 steps
+GAIN_FIELDS = ("k11", "k12", "k21", "k22", "alpha", "Gamma", "eps")
+# faults inside the short horizon
+DIST = dict(onset_min=0.2, onset_max=1.5, ramp_min=0.1, ramp_max=0.5)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _metrics_equal(a, b, idx_a=slice(None), idx_b=slice(None), rtol=0.0, atol=0.0):
+    for name, x, y in zip(sj.Metrics._fields, a, b):
+        x, y = np.asarray(x)[idx_a], np.asarray(y)[idx_b]
+        if rtol == 0 and atol == 0:
+            np.testing.assert_array_equal(x, y, err_msg=name)
+        else:
+            np.testing.assert_allclose(x, y, rtol=rtol, atol=atol, err_msg=name)
+
+
+@pytest.fixture(scope="module")
+def scenarios():
+    return sw.sample_scenarios(7, 6, sw.ScenarioDistribution(**DIST))
+
+
+@pytest.fixture(scope="module")
+def result(scenarios):
+    # 6 scenarios in chunks of 4: two chunks, the second padded with 2 copies
+    return sw.run_sweep(scenarios, "smftc", t_final=T, dt=DT, chunk_size=4)
+
+
+# ---------------------------------------------------------------------------- sampling
+
+
+def test_same_seed_same_scenarios_different_seed_differ():
+    a = sw.sample_scenarios(0, 5)
+    b = sw.sample_scenarios(jax.random.key(0), 5)
+    c = sw.sample_scenarios(1, 5)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a.reference.amplitude, c.reference.amplitude)
+    assert not np.array_equal(a.x0.q, c.x0.q)
+    # scenario i depends on (key, i) only: a slice can be drawn on its own (one per host)
+    d = sw.sample_scenarios(0, 3, start=2)
+    for x, y in zip(jax.tree_util.tree_leaves(a.take(slice(2, 5))), jax.tree_util.tree_leaves(d)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_samples_follow_the_distribution():
+    dist = sw.ScenarioDistribution(p_fail=(0.2, 0.3, 0.5), lam_min=0.2, lam_max=0.7,
+                                   onset_min=3.0, onset_max=4.0, p_ramp=0.5, ramp_min=1.0,
+                                   ramp_max=2.0, dq0_max=0.05)
+    s = sw.sample_scenarios(3, 400, dist)
+    lam, tf, ramp = s.fault.lam, s.fault.t_fault, s.fault.ramp
+    failing = lam < 1
+    n_fail = failing.sum(axis=1)
+    freq = np.bincount(n_fail, minlength=3) / len(s)
+    np.testing.assert_allclose(freq, [0.2, 0.3, 0.5], atol=0.08)
+    assert np.all((lam[failing] >= 0.2) & (lam[failing] <= 0.7))
+    assert np.all((tf[failing] >= 3.0) & (tf[failing] <= 4.0)) and np.all(tf[~failing] == 0)
+    ramped = ramp[failing] > 0
+    assert 0.35 < ramped.mean() < 0.65
+    assert np.all((ramp[failing][ramped] >= 1.0) & (ramp[failing][ramped] <= 2.0))
+    assert np.all(ramp[~failing] == 0)
+    nom = sj.paper_robot()
+    assert np.all(np.abs(s.robot.m2 / nom.m2 - 1) <= 0.2) and np.std(s.robot.m2) > 0
+    assert np.all(np.abs(s.robot.J2 / nom.J2 - 1) <= 0.2)
+    np.testing.assert_array_equal(s.robot.m1, nom.m1)
+    cols = s.columns()
+    assert np.all(np.abs(cols["dq0_1"]) <= 0.05) and np.all(np.abs(cols["dq0_2"]) <= 0.05)
+    # zero angular momentum at t = 0 for the perturbed plant
+    h = jax.vmap(sj.angular_momentum)(s.robot, s.x0.q, s.x0.qd)
+    np.testing.assert_allclose(h, 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("kw, field, text", [
+    (dict(lam_min=0.0), "lam_min", "(0, 1]"),
+    (dict(lam_max=1.5), "lam_max", "(0, 1]"),
+    (dict(lam_min=0.8, lam_max=0.5), "lam_min", "<= lam_max"),
+    (dict(onset_min=12.0, onset_max=3.0), "onset_min", "<= onset_max"),
+    (dict(onset_min=-1.0), "onset_min", ">= 0"),
+    (dict(p_ramp=1.5), "p_ramp", "[0, 1]"),
+    (dict(p_fail=(0.5, 0.5, 0.5)), "p_fail", "sum"),
+    (dict(p_fail=(0.5, 0.5)), "p_fail", "shape"),
+    (dict(m_rel=(0.0, 0.0, 1.0)), "m_rel", "[0, 1)"),
+    (dict(amp_max=4.0), "amp_max", "pi"),
+    (dict(dq0_max=2.0), "dq0_max", "pi/2"),
+    (dict(omega_min=float("nan")), "omega_min", "finite"),
+    (dict(ramp_min=3.0, ramp_max=1.0), "ramp_min", "<= ramp_max"),
+])
+def test_distribution_validation_names_the_field(kw, field, text):
+    with pytest.raises(ValueError) as e:
+        sw.ScenarioDistribution(**kw)
+    msg = str(e.value)
+    assert f"ScenarioDistribution.{field}" in msg and text in msg, msg
+    if field not in ("p_fail",) and "nan" not in str(kw):
+        assert repr(float(kw[field]) if np.ndim(kw[field]) == 0 else kw[field][2]) in msg, msg
+
+
+# ---------------------------------------------------------------------------- run_sweep
+
+
+def test_sweep_rows_equal_one_by_one_simulate(scenarios, result):
+    assert result.timing["n_compiles"] <= 1 and result.config["n_chunks"] == 2
+    ctrl = sw.make_controller("smftc")
+    nominal = sj.paper_robot()
+    for i in range(len(scenarios)):
+        m = sj.simulate(controller=ctrl, t_final=T, dt=DT, model=nominal, metrics_only=True,
+                        **scenarios.get(i))
+        for name, a, b in zip(sj.Metrics._fields, m, result.metrics):
+            np.testing.assert_allclose(np.asarray(b)[i], np.asarray(a), rtol=1e-10, atol=1e-12,
+                                       err_msg=f"scenario {i}, {name}")
+    rows = result.to_rows()
+    assert len(rows) == len(scenarios)
+    assert rows[3]["index"] == 3 and rows[3]["status_name"] == "ok"
+    assert rows[3]["rms_error_post_2"] == float(result.metrics.rms_error_post[3, 1])
+    assert rows[3]["lam_1"] == float(scenarios.fault.lam[3, 0])
+
+
+def test_chunk_size_does_not_change_results(scenarios, result):
+    small = sw.run_sweep(scenarios, "smftc", t_final=T, dt=DT, chunk_size=1)  # 2 per device
+    assert small.config["chunk_size"] == 2 * len(jax.local_devices())
+    assert small.config["n_chunks"] == -(-6 // small.config["chunk_size"])
+    _metrics_equal(result.metrics, small.metrics)  # bit for bit
+    calls = []
+    again = sw.run_sweep(scenarios, "smftc", t_final=T, dt=DT, chunk_size=4,
+                         progress=lambda done, total, s: calls.append((done, total)))
+    assert again.timing["n_compiles"] == 0  # same chunk shape: compiled once, reused
+    assert calls == [(4, 6), (6, 6)]
+    _metrics_equal(result.metrics, again.metrics)
+
+
+_TWO_DEVICES = textwrap.dedent("""
+    import sys, jax, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    from spacejax import sweep as sw
+    devs = jax.local_devices()
+    assert len(devs) == 2, devs
+    dist = sw.ScenarioDistribution(onset_min=0.2, onset_max=1.5, ramp_min=0.1, ramp_max=0.5)
+    sc = sw.sample_scenarios(7, 6, dist)
+    two = sw.run_sweep(sc, "smftc", t_final=2.0, dt=4e-3, chunk_size=4)
+    one = sw.run_sweep(sc, "smftc", t_final=2.0, dt=4e-3, chunk_size=4, devices=devs[:1])
+    assert two.config["n_devices"] == 2 and one.config["n_devices"] == 1
+    np.savez(sys.argv[1], **{"two_" + k: v for k, v in two.metrics._asdict().items()},
+             **{"one_" + k: v for k, v in one.metrics._asdict().items()})
+""")
+
+
+def test_device_count_does_not_change_results(result, tmp_path):
+    out = tmp_path / "two.npz"
+    # FMA-free code (the CLI's default on x86): results are then bit-for-bit the same
+    fma_free = platform.machine().lower() in ("x86_64", "amd64")
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    if fma_free:
+        flags += " " + sw.REPRODUCIBLE_XLA_FLAG
+    env = {**os.environ, "XLA_FLAGS": flags.strip(), "JAX_PLATFORMS": "cpu"}
+    p = subprocess.run([sys.executable, "-c", _TWO_DEVICES, str(out)], env=env, cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    r = np.load(out)
+    for name in sj.Metrics._fields:
+        if fma_free:
+            np.testing.assert_array_equal(r["two_" + name], r["one_" + name], err_msg=name)
+        else:
+            np.testing.assert_allclose(r["two_" + name], r["one_" + name], rtol=1e-12,
+                                       atol=1e-12, err_msg=name)
+        # and against this process (1 device, default code generation)
+        np.testing.assert_allclose(r["two_" + name], np.asarray(getattr(result.metrics, name)),
+                                   rtol=1e-12, atol=1e-12, err_msg=name)
+
+
+def test_diverging_scenarios_are_flagged_and_do_not_poison_others(scenarios, result):
+    sub = scenarios.take([0, 1, 2, 3])
+    q, qd = np.array(sub.x0.q), np.array(sub.x0.qd)
+    qd[1, 1] = 500.0  # above the 100 rad/s bound
+    q[2, 2] = np.nan  # non-finite state
+    bad = sw.Scenarios(robot=sub.robot, fault=sub.fault, reference=sub.reference,
+                       x0=sj.PlantState(q=q, qd=qd), index=sub.index)
+    r = sw.run_sweep(bad, "smftc", t_final=T, dt=DT, chunk_size=4)
+    np.testing.assert_array_equal(r.status, [OK, BOUND, NONFINITE, OK])
+    assert np.isinf(r.metrics.rms_error_post[1:3]).all()
+    assert np.isfinite(r.metrics.t_fail[1:3]).all() and np.isinf(r.metrics.t_fail[[0, 3]]).all()
+    # the healthy scenarios keep exactly the metrics they have in the clean sweep
+    _metrics_equal(r.metrics, result.metrics, [0, 3], [0, 3])
+    s = r.summary()
+    assert s["status_counts"] == {"ok": 2, "non-finite": 1, "bound exceeded": 1}
+    assert s["n_diverged"] == 2 and s["n_success"] <= 2
+    for k in sw.SUMMARY_KEYS:
+        assert s[k]["n"] == 2 and s[k]["n_nonfinite"] == 2
+        assert all(np.isfinite(s[k][f"p{p}"]) for p in (50, 90, 95, 99))
+    assert s["rms_error_post"]["max"] == pytest.approx(r.scalar("rms_error_post")[[0, 3]].max())
+    assert list(r.worst(2)) == [1, 2]  # diverged rank worst
+    assert not r.success[1:3].any()
+
+
+def test_summary_worst_and_csv(result, tmp_path):
+    s = result.summary()
+    assert s["n"] == 6 and sum(s["status_counts"].values()) == 6
+    v = result.scalar("rms_error_post")
+    assert s["rms_error_post"]["p50"] == pytest.approx(np.percentile(v, 50))
+    w = result.worst(3, key="max_tau")
+    assert list(w) == list(np.argsort(-result.scalar("max_tau"), kind="stable")[:3])
+    path = tmp_path / "s.csv"
+    result.write_csv(path)
+    import csv
+
+    rows = list(csv.DictReader(open(path)))
+    assert len(rows) == 6 and {"status", "status_name", "success", "lam_1", "m2",
+                                "rms_error_post_1"} <= set(rows[0])
+    assert float(rows[2]["max_tau_2"]) == float(result.metrics.max_tau[2, 1])
+
+
+def test_nan_means_not_applicable(result):
+    # lam_settling_time is NaN for a joint that does not fail
+    lst = np.array([[np.nan, 1.0], [np.nan, np.nan], [2.0, np.nan], [0.5, 0.2], [np.inf, 0.1],
+                    [3.0, 4.0]])
+    r = dataclasses.replace(result, metrics=result.metrics._replace(lam_settling_time=lst))
+    np.testing.assert_array_equal(r.scalar("lam_settling_time"),
+                                  [1.0, np.nan, 2.0, 0.5, np.inf, 4.0])
+    assert list(r.worst(6, "lam_settling_time")) == [4, 5, 2, 0, 3, 1]
+
+
+def test_resimulate_worst_gives_full_trajectories_with_the_sweep_metrics(result):
+    w = result.worst(1)
+    (traj,) = sw.resimulate(result.scenarios, w, "smftc", t_final=T, dt=DT, decimate=20)
+    assert traj.t.shape == (int(round(T / DT)) // 20,) and traj.q.shape == (traj.t.size, 3)
+    for name, a, b in zip(sj.Metrics._fields, traj.metrics, result.metrics):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b)[w[0]], rtol=1e-10, atol=1e-12,
+                                   err_msg=name)
+
+
+def test_envelope_onset_grid():
+    env = sw.envelope_grid("onset", x=[0.3, 1.0], y=[0.5, 1.0], joint=2, controllers=("smftc",),
+                           t_final=T, dt=DT, chunk_size=4)
+    assert env.grid("smftc").shape == (2, 2)
+    lam = env.results["smftc"].scenarios.fault.lam.reshape(2, 2, 2)
+    np.testing.assert_array_equal(lam[..., 1], [[0.3, 1.0], [0.3, 1.0]])
+    np.testing.assert_array_equal(lam[..., 0], 1.0)
+    assert set(env.to_dict()) >= {"x", "y", "success", "success_rate"}
+
+
+def test_load_gains(tmp_path):
+    g = sj.paper_gains()
+    fields = {k: float(getattr(g, k)) for k in GAIN_FIELDS}
+    (tmp_path / "a.json").write_text(json.dumps({**fields, "loss": 0.1}))
+    (tmp_path / "b.json").write_text(json.dumps({"gains": {**fields, "k11": 0.3}, "history": []}))
+    assert float(sw.load_gains(tmp_path / "a.json").k12) == 0.8
+    assert float(sw.load_gains(tmp_path / "b.json").k11) == 0.3
+    (tmp_path / "c.json").write_text(json.dumps({"k11": 1.0}))
+    with pytest.raises(ValueError, match="missing k12"):
+        sw.load_gains(tmp_path / "c.json")
+
+
+# ---------------------------------------------------------------------------- CLI
+
+
+def test_cli_small_run_writes_csv_json_figures(tmp_path, capsys):
+    g = sj.paper_gains()
+    gains = tmp_path / "gains.json"
+    gains.write_text(json.dumps({"gains": {k: float(getattr(g, k)) for k in GAIN_FIELDS},
+                                 "loss": 1.0}))
+    out = tmp_path / "out"
+    rc = sw.main(["--n", "4", "--t-final", str(T), "--dt", str(DT), "--chunk-size", "4",
+                  "--dtype", "float64", "--seed", "7", "--out", str(out), "--gains", str(gains),
+                  "--worst", "2", "--grid", "--grid-size", "2", "--payload", "0.1",
+                  "--onset-min", "0.2", "--onset-max", "1.5", "--ramp-min", "0.1",
+                  "--ramp-max", "0.5"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert "4/4" in cap.err and "scenarios/s" in cap.err  # progress line
+    assert "worst 2" in cap.out
+    for f in ("scenarios.csv", "summary.json", "histograms.png", "worst.png", "envelope.png",
+              "worst_trajectories.npz", "envelope.npz"):
+        assert (out / f).stat().st_size > 0, f
+    lines = (out / "scenarios.csv").read_text().splitlines()
+    assert len(lines) == 5 and "status" in lines[0].split(",")
+    s = json.loads((out / "summary.json").read_text())
+    assert s["summary"]["n"] == 4 and len(s["worst"]["cases"]) == 2
+    assert s["config"]["distribution"]["m_rel"][2] == 0.1
+    assert s["config"]["gains"]["k12"] == 0.8
+    assert set(s["envelope"]["success"]) == set(sw.CONTROLLERS)
+    assert s["timing"]["scenario_steps_per_s"] > 0
+    assert s["config"]["cpu_codegen"]  # whether the FMA-free flag could be applied
+    w = np.load(out / "worst_trajectories.npz")
+    assert w["0_t"].ndim == 1 and w["0_q"].shape == (w["0_t"].size, 3)
+    worst = s["worst"]["cases"][0]
+    assert worst["resim_status"] == worst["status_name"]
+    assert int(w["0_index"]) == worst["index"]
+
+
+@pytest.mark.parametrize("argv", [
+    ["--controller", "foo"],
+    ["--n", "0"],
+    ["--n", "abc"],
+    ["--lam-min", "1.5"],
+    ["--lam-min", "0.8", "--lam-max", "0.5"],
+    ["--p-fail", "0.5,0.5,0.5"],
+    ["--p-fail", "0.5,x,0.5"],
+    ["--dtype", "float16"],
+    ["--t-final", "2.0005"],
+    ["--dt", "-1"],
+    ["--payload", "1.5"],
+    ["--gains", "does-not-exist.json"],
+    ["--controller", "ctc", "--gains", "GAINS"],
+    ["--bogus"],
+    [],  # no --out
+])
+def test_cli_bad_options_exit_2_with_one_line(argv, tmp_path, capsys):
+    g = tmp_path / "g.json"
+    g.write_text(json.dumps({k: 1.0 for k in GAIN_FIELDS}))
+    argv = [str(g) if a == "GAINS" else a for a in argv]
+    if argv:
+        argv = argv + ["--out", str(tmp_path / "o")]
+    rc = sw.main(argv)
+    cap = capsys.readouterr()
+    assert rc == 2
+    lines = cap.err.strip().splitlines()
+    assert len(lines) == 1 and "error" in lines[0] and "Traceback" not in cap.err, cap.err
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_existing_out_dir_needs_force(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("precious")
+    rc = sw.main(["--n", "2", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--force" in err[0]
+    assert sorted(os.listdir(out)) == ["keep.txt"]
+
+
+def test_cli_module_entry_point(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "spacejax.sweep", "--n", "0", "--out",
+                        str(tmp_path / "o")], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
