@@ -1,0 +1,1 @@
+"""Benchmarks of spacejax (python -m benchmarks.run) and independent NumPy/SciPy baselines."""

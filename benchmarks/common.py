@@ -1,0 +1,394 @@
+"""JAX-side helpers shared by the benchmark runner and its worker subprocesses.
+
+Everything that touches spacejax lives here, so switching the batched engine (``run_sweep``
+when ``spacejax.sweep`` provides it, else ``jit(vmap(simulate))``) is one place.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+
+import numpy as np
+
+import jax
+import jax.numpy as jnp
+
+from spacejax import ctc, paper_robot, simulate, smftc
+from spacejax.controllers import CTC, SMFTC, SMFTCGains
+
+from . import baselines
+
+try:  # the sweep module is another engineer's; fall back to a local vmap when absent
+    from spacejax.sweep import run_sweep as _run_sweep, sample_scenarios as _sample_scenarios
+except ImportError:  # pragma: no cover - depends on the package state
+    _run_sweep = _sample_scenarios = None
+
+GAIN_NAMES = tuple(f.name for f in dataclasses.fields(SMFTCGains))
+
+
+def have_sweep() -> bool:
+    return _run_sweep is not None
+
+
+def make_controller(name: str, *, sign="hard"):
+    """"smftc" (paper gains, projected lam_hat) or "ctc" (kp 10, kv 6)."""
+    if name == "smftc":
+        return smftc(sign=sign)
+    if name == "ctc":
+        return ctc()
+    raise ValueError(f"controller = {name!r} is invalid: must be 'smftc' or 'ctc'")
+
+
+# --------------------------------------------------------------------------------------
+# scenarios
+# --------------------------------------------------------------------------------------
+
+class Batch:
+    """Plain-array batch of scenarios: robot (plant, (B,) leaves), fault, reference, x0."""
+
+    def __init__(self, robot, fault, reference, x0):
+        self.robot, self.fault, self.reference, self.x0 = robot, fault, reference, x0
+
+    def __len__(self):
+        return int(np.shape(self.fault.lam)[0])
+
+    def take(self, n):
+        f = lambda t: jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], t)
+        return Batch(f(self.robot), f(self.fault), f(self.reference), f(self.x0))
+
+
+def sample(seed: int, n: int):
+    """(Batch, Scenarios or None): n scenarios of spacejax.sweep's default
+    ScenarioDistribution, or, without the sweep module, paper-like step faults with random
+    gains, onsets and initial offsets (and None)."""
+    if _sample_scenarios is not None:
+        sc = _sample_scenarios(seed, n)
+        return Batch(sc.robot, sc.fault, sc.reference, sc.x0), sc
+    from spacejax import initial_state, paper_reference, step_fault  # pragma: no cover
+    rng = np.random.default_rng(seed)
+    lam = rng.uniform(0.1, 0.9, (n, 2))
+    tf = rng.uniform(5.0, 20.0, (n, 2))
+    fault = step_fault(tf, lam, np.zeros((n, 2)))
+    robot = jax.tree_util.tree_map(lambda a: np.full(n, float(a)), paper_robot())
+    ref = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (n, 2)).copy(), paper_reference())
+    dq = rng.uniform(-0.1, 0.1, (n, 2))
+    x0s = [initial_state(paper_robot(), paper_reference(), dq_r=d) for d in dq]
+    x0 = type(x0s[0])(np.stack([np.asarray(x.q) for x in x0s]), np.stack([np.asarray(x.qd) for x in x0s]))
+    return Batch(robot, fault, ref, x0), None
+
+
+def scale_onsets(batch: Batch, t_final: float, nominal_horizon: float = 30.0) -> Batch:
+    """Shrink fault onsets and ramps by t_final / nominal_horizon when the horizon is
+    shorter than the distribution's 30 s, so that short (quick/smoke) runs still see the
+    faults and a post-fault loss is not identically zero."""
+    if t_final >= nominal_horizon:
+        return batch
+    f = t_final / nominal_horizon
+    fault = dataclasses.replace(batch.fault, t_fault=np.asarray(batch.fault.t_fault) * f,
+                                ramp=np.asarray(batch.fault.ramp) * f)
+    return Batch(batch.robot, fault, batch.reference, batch.x0)
+
+
+def scenarios_like(scenarios, batch: Batch):
+    """spacejax.sweep.Scenarios with the robot/fault/reference/x0 of ``batch``."""
+    return dataclasses.replace(scenarios, robot=batch.robot, fault=batch.fault,
+                               reference=batch.reference, x0=batch.x0)
+
+
+def to_baseline(batch: Batch) -> dict:
+    """The batch as baselines.scenario_arrays (NumPy, float64)."""
+    r = batch.robot
+    return baselines.scenario_arrays(
+        {k: np.asarray(getattr(r, k)) for k in baselines.ROBOT_FIELDS},
+        (batch.fault.t_fault, batch.fault.lam, batch.fault.ramp),
+        (batch.reference.amplitude, batch.reference.omega, batch.reference.phase,
+         batch.reference.offset),
+        batch.x0.q, batch.x0.qd)
+
+
+def controller_to_baseline(c) -> dict:
+    f = lambda a: np.asarray(a, dtype=np.float64)
+    if isinstance(c, SMFTC):
+        g = {k: float(getattr(c.gains, k)) for k in GAIN_NAMES}
+        return baselines.controller_dict(
+            "smftc", **g, v0=f(c.v0), lam_hat0=f(c.lam_hat0),
+            lam_bounds=None if c.lam_bounds is None else tuple(float(x) for x in c.lam_bounds),
+            sign=c.sign, sign_width=float(c.sign_width))
+    if isinstance(c, CTC):
+        return baselines.controller_dict("ctc", kp=float(c.kp), kv=float(c.kv))
+    raise ValueError(f"controller {c!r}: not SMFTC or CTC")
+
+
+def model_to_baseline(robot=None) -> dict:
+    robot = paper_robot() if robot is None else robot
+    return {k: float(getattr(robot, k)) for k in baselines.ROBOT_FIELDS}
+
+
+# --------------------------------------------------------------------------------------
+# batched rollouts
+# --------------------------------------------------------------------------------------
+
+@functools.lru_cache(maxsize=None)
+def _vmapped(n_steps, dt, dtype_name):
+    """jit(vmap(simulate)) over scenarios; the controller is an (unbatched) argument, so
+    one compiled function serves every controller of the same structure."""
+    nominal = paper_robot()
+    t_final = n_steps * dt
+
+    def one(controller, robot, fault, reference, x0):
+        return simulate(robot, controller, fault, reference, t_final=t_final, dt=dt, x0=x0,
+                        model=nominal, metrics_only=True, dtype=dtype_name)
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, 0)))
+
+
+def _as_dtype(tree, dtype):
+    def c(a):
+        a = np.asarray(a)
+        return jnp.asarray(a, dtype) if np.issubdtype(a.dtype, np.floating) else jnp.asarray(a)
+
+    return jax.tree_util.tree_map(c, tree)
+
+
+class Engine:
+    """Metrics-only batched rollout of a fixed batch: ``engine()`` runs it once and returns
+    the metrics as numpy arrays (after the computation finished).
+
+    kind "sweep": spacejax.sweep.run_sweep (one chunk = the whole batch, sharded over the
+    first ``devices`` local devices; it caches its compiled chunk); kind "vmap":
+    jax.jit(jax.vmap(simulate)) on one device. "auto": sweep when spacejax.sweep exists.
+    ``warm_up()`` makes the first call and sets ``compile_s`` (sweep: its AOT compile;
+    vmap: tracing + lowering + XLA compile durations from jax.monitoring).
+    """
+
+    def __init__(self, batch: Batch, scenarios, controller, *, t_final, dt, dtype,
+                 devices=None, kind="auto"):
+        self.kind = ("sweep" if have_sweep() else "vmap") if kind == "auto" else kind
+        self.n, self.dt, self.t_final = len(batch), dt, t_final
+        self.dtype = jnp.dtype(dtype)
+        devs = jax.local_devices()
+        self.devices = devs if devices is None else devs[:devices]
+        if self.kind == "sweep":
+            if scenarios is None:
+                raise ValueError("the sweep engine needs spacejax.sweep.Scenarios")
+            self._call = lambda: _run_sweep(scenarios, controller, t_final=t_final, dt=dt,
+                                            chunk_size=self.n, devices=self.devices,
+                                            dtype=self.dtype.name)
+        elif self.kind == "vmap":
+            if len(self.devices) != 1:
+                raise ValueError("the vmap engine runs on one device (use the sweep engine)")
+            f = _vmapped(int(round(t_final / dt)), float(dt), self.dtype.name)
+            args = _as_dtype((controller, batch.robot, batch.fault, batch.reference,
+                              tuple(batch.x0)), self.dtype)
+            args = (*args[:4], type(batch.x0)(*args[4]))
+            self._call = lambda: f(*args)
+        else:
+            raise ValueError(f"engine kind = {kind!r} is invalid: must be auto, sweep or vmap")
+
+    def __call__(self):
+        out = self._call()
+        if self.kind == "sweep":
+            self.last_timing = out.timing
+            return out.metrics  # numpy arrays: already waited for
+        out = jax.block_until_ready(out)
+        return jax.tree_util.tree_map(np.asarray, out)
+
+    def warm_up(self):
+        with CompileCounter() as cc:
+            t0 = time.perf_counter()
+            m = self()
+            self.first_call_s = time.perf_counter() - t0
+        self.compile_s = (float(self.last_timing["compile_s"]) if self.kind == "sweep"
+                          else cc.seconds)
+        self.n_compiles = cc.n_backend
+        return m
+
+
+def time_repeats(fn, repeats: int):
+    """Wall times [s] of ``repeats`` calls of ``fn`` (which must block on its outputs)."""
+    out = []
+    for _ in range(max(1, int(repeats))):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def metrics_dict(m) -> dict:
+    return {k: np.asarray(getattr(m, k)) for k in m._fields}
+
+
+# --------------------------------------------------------------------------------------
+# gradient of a tuning-like loss
+# --------------------------------------------------------------------------------------
+
+def tuning_loss_fn(batch: Batch, *, t_final, dt, checkpoint=None, dtype=jnp.float64,
+                   sign="tanh", sign_width=0.05):
+    """Local stand-in loss (used when the tuning package has no loss):
+    loss(log_gains (7,)) = mean over scenarios of the post-fault ITAE summed over joints,
+    SMFTC with a smooth sign (the hard sign's gradient is zero almost everywhere)."""
+    nominal = paper_robot()
+    args = jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a, dtype) if np.issubdtype(np.asarray(a).dtype, np.floating) else a,
+        (batch.robot, batch.fault, batch.reference, tuple(batch.x0)))
+    robot, fault, reference, x0 = args
+    x0 = type(batch.x0)(*x0)
+    base = smftc(sign=sign, sign_width=sign_width)
+
+    def loss(log_g):
+        g = SMFTCGains(**{k: jnp.exp(log_g[i]) for i, k in enumerate(GAIN_NAMES)})
+        c = dataclasses.replace(base, gains=g)
+
+        def one(r, f, ref, x):
+            m = simulate(r, c, f, ref, t_final=t_final, dt=dt, x0=x, model=nominal,
+                         metrics_only=True, checkpoint=checkpoint, dtype=dtype)
+            return jnp.sum(m.itae_post)
+
+        return jnp.mean(jax.vmap(one)(robot, fault, reference, x0))
+
+    g0 = smftc().gains
+    p0 = jnp.log(jnp.asarray([float(getattr(g0, k)) for k in GAIN_NAMES], dtype))
+    return loss, p0
+
+
+def forward_mode_value_and_grad(loss):
+    """(value, gradient) by forward mode: one JVP per parameter, vmapped (= jacfwd)."""
+
+    def vg(p):
+        basis = jnp.eye(p.shape[0], dtype=p.dtype)
+        vals, tans = jax.vmap(lambda v: jax.jvp(loss, (p,), (v,)))(basis)
+        return vals[0], tans
+
+    return vg
+
+
+def _tuning_loss():
+    try:
+        from tuning.loss import LossWeights, RolloutSpec, batch_fn
+        from tuning.params import DELTA_FLOOR, from_gains
+    except ImportError:
+        return None
+    return LossWeights, RolloutSpec, batch_fn, DELTA_FLOOR, from_gains
+
+
+class LossProgram:
+    """One jitted evaluation of a tuning-like loss on a batch, in ``mode`` "forward" (value
+    only), "reverse" (value_and_grad, ``simulate(checkpoint=K)``) or "forward_mode" (one
+    JVP per parameter, i.e. jacfwd).
+
+    source "tuning": the tuning package's loss (``tuning.loss.batch_fn``: weighted
+    post-fault ITAE, lam_hat error, effort and chattering, tanh sign of width 0.05,
+    per-scenario gradients w.r.t. its 8 constrained parameters); "local": mean post-fault
+    ITAE w.r.t. the 7 log-gains (:func:`tuning_loss_fn`); "auto": tuning when importable.
+
+    ``fn(*args(shift))`` evaluates at parameters shifted by ``shift`` (new values, same
+    shapes); ``summary(out)`` gives (loss value, gradient (n_params,) or None).
+    """
+
+    def __init__(self, batch: Batch, *, mode, t_final, dt, checkpoint=None, dtype="float64",
+                 source="auto"):
+        if mode not in ("forward", "reverse", "forward_mode"):
+            raise ValueError(f"mode = {mode!r} is invalid")
+        dtype = jnp.dtype(dtype)
+        tl = _tuning_loss() if source in ("auto", "tuning") else None
+        if source == "tuning" and tl is None:
+            raise ValueError("the tuning package's loss is not importable")
+        self.mode = mode
+        if tl is not None:
+            LossWeights, RolloutSpec, batch_fn, DELTA_FLOOR, from_gains = tl
+            self.source = "tuning.loss.batch_fn"
+            spec = RolloutSpec(t_final=t_final, dt=dt, checkpoint=checkpoint, sign="tanh",
+                               dtype=dtype.name)
+            w = LossWeights()
+            self.fn = batch_fn(spec, {"forward": "value", "reverse": "rev", "forward_mode": "fwd"}[mode],
+                               chunk=None, tau_limit=w.tau_limit)
+            delta = np.array([DELTA_FLOOR, DELTA_FLOOR])
+            theta0 = np.asarray(from_gains(None, delta).theta, float)
+            scen = _as_dtype((batch.robot, batch.fault, batch.reference, tuple(batch.x0)), dtype)
+            scen = (*scen[:3], type(batch.x0)(*scen[3]))
+            rest = tuple(jnp.asarray(x, dtype) for x in (delta, 0.05, w.vector(), w.diverged))
+            self.args = lambda shift=0.0: (jnp.asarray(theta0 + shift, dtype), scen, *rest)
+            self.n_params = theta0.size
+            self.description = ("tuning.loss (LossWeights() defaults, unit scales), sign tanh "
+                                f"width 0.05, {theta0.size} parameters")
+        else:
+            self.source = "local"
+            loss, p0 = tuning_loss_fn(batch, t_final=t_final, dt=dt,
+                                      checkpoint=checkpoint if mode == "reverse" else None, dtype=dtype)
+            p0 = np.asarray(p0)
+            self.fn = jax.jit({"forward": loss, "reverse": jax.value_and_grad(loss),
+                               "forward_mode": forward_mode_value_and_grad(loss)}[mode])
+            self.args = lambda shift=0.0: (jnp.asarray(p0 + shift, dtype),)
+            self.n_params = p0.size
+            self.description = "mean post-fault ITAE (local), sign tanh width 0.05, 7 log-gains"
+
+    def summary(self, out):
+        if self.source == "local":
+            if self.mode == "forward":
+                return float(out), None
+            return float(out[0]), np.asarray(out[1])
+        L, g = np.asarray(out[0]), np.asarray(out[1])
+        return float(np.mean(L)), (None if self.mode == "forward" else g.mean(axis=0))
+
+
+# --------------------------------------------------------------------------------------
+# compile-event counting
+# --------------------------------------------------------------------------------------
+
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                  "/jax/core/compile/backend_compile_duration")
+
+
+class CompileCounter:
+    """Counts XLA backend compilations (and sums tracing + lowering + compile durations)
+    via jax.monitoring while active (``with CompileCounter() as c: ...``)."""
+
+    _installed = None
+
+    def __init__(self):
+        self.n_backend = 0
+        self.seconds = 0.0
+        self.names = []
+        self._on = False
+        if CompileCounter._installed is None:
+            CompileCounter._installed = []
+            jax.monitoring.register_event_duration_secs_listener(CompileCounter._dispatch)
+
+    @staticmethod
+    def _dispatch(event, duration, **kw):
+        for c in CompileCounter._installed:
+            c._event(event, duration, **kw)
+
+    def _event(self, event, duration, **kw):
+        if event in COMPILE_EVENTS:
+            self.seconds += float(duration)
+            if event == COMPILE_EVENTS[2]:
+                self.n_backend += 1
+                self.names.append(str(kw.get("fun_name", "?")))
+
+    def __enter__(self):
+        CompileCounter._installed.append(self)
+        return self
+
+    def __exit__(self, *exc):
+        CompileCounter._installed.remove(self)
+        return False
+
+
+def rel_diff(a, b):
+    """max |a - b| / max(|b|, tiny) over finite entries; inf when the non-finite entries
+    differ (NaN where the other has none, inf of another sign)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    fa, fb = np.isfinite(a), np.isfinite(b)
+    same_nan = np.array_equal(np.isnan(a), np.isnan(b))
+    same_inf = np.array_equal(np.where(np.isinf(a), a, 0.0), np.where(np.isinf(b), b, 0.0))
+    if np.any(fa != fb) or not (same_nan and same_inf):
+        return math.inf
+    if not fa.any():
+        return 0.0
+    d = np.abs(a[fa] - b[fb]) / np.maximum(np.abs(b[fb]), 1e-300)
+    return float(d.max())
