@@ -20,7 +20,7 @@ from ._pytree import check_field, positive_finite, pytree_dataclass, repr_with_u
 from .dynamics import _coriolis_closed, inertia_coefficients, joint_trig, mass_entries
 from .joint import _dbar_entries, dbar_and_hbar, inv_sym2
 
-SIGNS = ("hard", "tanh", "sat")
+SIGNS = ("hard", "tanh", "sat", "ste")
 
 
 @pytree_dataclass
@@ -84,10 +84,28 @@ class SMFTCState(NamedTuple):
     lam_hat: jax.Array  # (2,) diagonal of Lambda_hat, eq. (20)
 
 
+@jax.custom_jvp
+def ste_sign(S, width):
+    """sgn(S) forward; the derivative of tanh(S / width) backward (straight-through)."""
+    return jnp.sign(S)
+
+
+@ste_sign.defjvp
+def _ste_sign_jvp(primals, tangents):
+    S, width = primals
+    dS, dw = tangents
+    u = S / width
+    sech2 = 1.0 - jnp.tanh(u) ** 2
+    return jnp.sign(S), sech2 * (dS - u * dw) / width
+
+
 def smooth_sign(S, kind: str, width):
-    """sgn(S) (``"hard"``) or a boundary-layer surrogate of half-width ``width``."""
+    """sgn(S) (``"hard"``), a boundary-layer surrogate of half-width ``width`` (``"tanh"``,
+    ``"sat"``), or ``"ste"``: the true sign with the tanh derivative for gradients."""
     if kind == "hard":
         return jnp.sign(S)
+    if kind == "ste":
+        return ste_sign(S, jnp.asarray(width, S.dtype))
     if kind == "tanh":
         return jnp.tanh(S / width)
     return jnp.clip(S / width, -1.0, 1.0)  # "sat"
@@ -155,8 +173,9 @@ def smftc(gains: SMFTCGains | None = None, *, v0=(0.1, 0.1), lam_hat0=(1.5, 1.5)
       v0: (2,) initial v of eq. (19). Section 5 uses (0.1, 0.1).
       lam_hat0: (2,) initial fault estimate; Section 5 uses (1.5, 1.5) in case 5.1 and
         (0.5, 0.8) in case 5.2.
-      sign: ``"hard"`` (true sgn), ``"tanh"`` (tanh(S/w)) or ``"sat"`` (clip(S/w, -1, 1)):
-        the smooth ones give useful gradients for tuning.
+      sign: ``"hard"`` (true sgn), ``"tanh"`` (tanh(S/w)), ``"sat"`` (clip(S/w, -1, 1)) or
+        ``"ste"`` (true sgn forward, tanh derivative backward): all but "hard" give useful
+        gradients for tuning.
       sign_width: boundary-layer width w of the smooth signs [rad/s]; ignored for "hard".
       lam_bounds: (lo, hi) projection of lam_hat after each update (default (0.1, 2.0)),
         or None for the literal eq. (20), which lets lam_hat cross zero (see docs).
