@@ -174,6 +174,21 @@ def test_gradient_finite_at_S_zero_and_with_active_projection():
     assert math.isfinite(ev.loss) and np.all(np.isfinite(ev.grad)) and ev.grad_dropped == 0
 
 
+@pytest.mark.parametrize("sign", ["ste", "ste-step"])
+def test_straight_through_sign_runs_the_true_sign_and_has_finite_gradients(scen, sign):
+    g = to_gains(jnp.asarray(theta0()), jnp.asarray(DELTA))
+    g = sj.SMFTCGains(**{k: float(getattr(g, k)) for k in optimize.GAIN_FIELDS})
+    spec = RolloutSpec(t_final=T, dt=DT, sign=sign)
+    kw = dict(t_final=T, dt=DT, metrics_only=True)
+    m_ste = sj.simulate(sj.paper_robot(), spec.controller(g, 0.05), sj.paper_fault(), **kw)
+    m_hard = sj.simulate(sj.paper_robot(), sj.smftc(g), sj.paper_fault(), **kw)
+    for f in m_hard._fields:  # same trajectory, bit for bit
+        assert np.array_equal(np.asarray(getattr(m_ste, f)), np.asarray(getattr(m_hard, f)),
+                              equal_nan=True), f
+    ev = objective(sign=sign).evaluate(theta0(), scen, 0.05)
+    assert math.isfinite(ev.loss) and np.all(np.isfinite(ev.grad)) and np.any(ev.grad != 0)
+
+
 def test_width_schedule_shrinks_geometrically():
     ws = [width_schedule(i, 5, 0.05, 0.005) for i in range(5)]
     assert ws[0] == pytest.approx(0.05) and ws[-1] == pytest.approx(0.005)

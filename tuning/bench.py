@@ -107,7 +107,7 @@ def main(argv=None) -> int:
     ap.add_argument("--modes", default="value,fwd,rev")
     ap.add_argument("--checkpoint", type=int, default=None)
     ap.add_argument("--chunk", type=int, default=None)
-    ap.add_argument("--sign", default="ste", choices=("tanh", "ste", "sat"))
+    ap.add_argument("--sign", default="ste", choices=("tanh", "ste", "ste-step", "sat"))
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--json", default=None, help="also write the results to this file")
     a = ap.parse_args(argv)

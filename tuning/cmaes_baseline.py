@@ -92,11 +92,16 @@ def run_cmaes(objective: Objective, theta0, batches, width, budget_rollouts: int
 
 
 def heldout_losses(objective: Objective, thetas, scenarios, width) -> dict:
-    """Held-out loss of each theta: with the true sign ("hard") and with tanh at ``width``."""
-    out = {"hard": [], "smooth": []}
+    """Held-out loss of each theta with the true sign ("hard"), and with the training sign
+    at ``width`` ("train"; the same numbers for the straight-through signs, whose forward
+    pass is the true sign, so they are not recomputed)."""
+    out = {"hard": [], "train": []}
+    same = objective.spec.sign in ("ste", "ste-step", "hard")
     for th in thetas:
-        out["hard"].append(objective.evaluate(th, scenarios, width, grad=False, sign="hard").loss)
-        out["smooth"].append(objective.evaluate(th, scenarios, width, grad=False).loss)
+        h = objective.evaluate(th, scenarios, width, grad=False, sign="hard").loss
+        out["hard"].append(h)
+        out["train"].append(h if same else objective.evaluate(th, scenarios, width,
+                                                              grad=False).loss)
     return out
 
 
@@ -154,10 +159,10 @@ def compare_on_tuner(tuner, *, n_heldout: int = 64, cma_batch: int | None = None
         "budget_rollouts": budget, "heldout_n": n_heldout, "heldout_seed": c.holdout_seed + 1,
         "width_final": w_final,
         "gradient": {"rollouts": gd_roll, "wall_s": gd_wall, "heldout_loss": gd_loss["hard"],
-                     "heldout_loss_smooth": gd_loss["smooth"], "batch": c.batch,
+                     "heldout_loss_train_sign": gd_loss["train"], "batch": c.batch,
                      "mode": c.mode},
         "cmaes": {"rollouts": [cm_roll[i] for i in sel], "wall_s": [cm_wall[i] for i in sel],
-                  "heldout_loss": cm_loss["hard"], "heldout_loss_smooth": cm_loss["smooth"],
+                  "heldout_loss": cm_loss["hard"], "heldout_loss_train_sign": cm_loss["train"],
                   "popsize": res["popsize"], "batch": cb, "generations": res["generations"],
                   "total_s_with_compile": cma_total},
     }
@@ -165,13 +170,13 @@ def compare_on_tuner(tuner, *, n_heldout: int = 64, cma_batch: int | None = None
              f"Budget {budget} rollouts; CMA-ES population {res['popsize']} x {cb} scenarios "
              f"per candidate ({res['generations']} generations), gradient {c.iters} x "
              f"{c.batch}. Held-out loss on {n_heldout} scenarios (seed {c.holdout_seed + 1}) "
-             f"with the true sign (and tanh at width {w_final:.3g}); wall time excludes "
-             f"compilation and held-out evaluations.", "",
-             "| method | rollouts | wall [s] | held-out loss (true sign) | held-out loss (tanh) |",
+             f"with the true sign (and with the training sign `{obj.spec.sign}` at width "
+             f"{w_final:.3g}); wall time excludes compilation and held-out evaluations.", "",
+             "| method | rollouts | wall [s] | held-out loss (true sign) | held-out loss (training sign) |",
              "|---|---|---|---|---|"]
     for name, d in (("gradient (Adam)", out["gradient"]), ("CMA-ES", out["cmaes"])):
         for r, w, l1, l2 in zip(d["rollouts"], d["wall_s"], d["heldout_loss"],
-                                d["heldout_loss_smooth"]):
+                                d["heldout_loss_train_sign"]):
             lines.append(f"| {name} | {r} | {w:.1f} | {l1:.4g} | {l2:.4g} |")
     lines.append("")
     out["report_lines"] = lines
@@ -181,7 +186,7 @@ def compare_on_tuner(tuner, *, n_heldout: int = 64, cma_batch: int | None = None
 PROFILES = {
     # every code path on tiny sizes (tests / benchmarks smoke): numbers meaningless
     "smoke": dict(iters=2, batch=2, t_final=0.4, dt=4e-3, holdout=0, delta=[0.05, 0.05],
-                  dist={"onset_min": 0.05, "onset_max": 0.2, "ramp_max": 0.1}),
+                  dist={"onset_min": 0.05, "onset_max": 0.2, "ramp_min": 0.05, "ramp_max": 0.1}),
     "quick": dict(iters=8, batch=4, t_final=10.0, dt=2e-3, holdout=0, delta_scenarios=2,
                   dist={"onset_min": 2.0, "onset_max": 6.0, "ramp_max": 2.0}),
     "full": dict(iters=40, batch=16, holdout=0),

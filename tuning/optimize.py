@@ -42,6 +42,8 @@ from .params import (DELTA_FLOOR, N_THETA, THETA_NAMES, check_delta, constrain, 
                      from_gains)
 
 PROG = "python -m tuning.optimize"
+#: training signs: straight-through (sign-level, step-level) or smoothed
+SIGNS = ("ste", "ste-step", "tanh", "sat")
 GAIN_FIELDS = ("k11", "k12", "k21", "k22", "alpha", "Gamma", "eps")
 STATE_FILE, HISTORY_FILE, CONFIG_FILE = "state.npz", "history.json", "config.json"
 GAINS_FILE, REPORT_FILE = "tuned_gains.json", "report.md"
@@ -89,6 +91,7 @@ class TuneConfig:
     checkpoint: int | None = None
     sign: str = "ste"
     robust: float | None = 3.0
+    explode: float | None = 100.0
     width0: float = 0.05
     width1: float = 0.02
     weights: dict = dataclasses.field(default_factory=lambda: LossWeights().to_dict())
@@ -129,14 +132,16 @@ class TuneConfig:
         n = n_steps_for(self.t_final, self.dt)
         if self.mode not in ("fwd", "rev"):
             raise ValueError(f"mode = {self.mode!r} is invalid: must be 'fwd' or 'rev'")
-        if self.sign not in ("tanh", "sat", "ste"):
-            raise ValueError(f"sign = {self.sign!r} is invalid: must be tanh, sat or ste")
+        if self.sign not in SIGNS:
+            raise ValueError(f"sign = {self.sign!r} is invalid: must be one of {', '.join(SIGNS)}")
         if self.dtype not in ("float64", "float32"):
             raise ValueError(f"dtype = {self.dtype!r} is invalid: must be float64 or float32")
         if self.chunk is not None:
             pos_int("chunk")
         if self.robust is not None:
             pos_float("robust")
+        if self.explode is not None:
+            pos_float("explode")
         if self.checkpoint is not None:
             pos_int("checkpoint")
             if n % self.checkpoint:
@@ -329,6 +334,9 @@ class Tuner:
             applied, reason = False, "non-finite loss"
         elif ev.grad_dropped * 2 > len(ev.L):
             applied, reason = False, f"{ev.grad_dropped}/{len(ev.L)} scenario gradients non-finite"
+        elif self._exploded(gnorm):
+            applied, reason = False, (f"gradient norm {gnorm:.3g} > {self.config.explode:g} x "
+                                      f"the median of the accepted ones")
         else:
             self.theta, self.opt_state, applied, reason = apply_update(
                 self.tx, self.theta, self.opt_state, ev.grad)
@@ -351,6 +359,15 @@ class Tuner:
             self.timing["first_iteration_s"] = dt_s
         self.save()
         return rec
+
+    def _exploded(self, gnorm: float) -> bool:
+        """True when ``gnorm`` exceeds ``explode`` x the median norm of the accepted steps
+        so far (needs 3 of them): the tangents blew up, the direction is not trustworthy."""
+        if self.config.explode is None or not math.isfinite(gnorm):
+            return False
+        past = [r["grad_norm"] for r in self.history if not r["skipped"]
+                and r["grad_norm"] is not None and math.isfinite(r["grad_norm"])]
+        return len(past) >= 3 and gnorm > self.config.explode * float(np.median(past))
 
     def run(self, progress: Callable | None = None):
         while self.iteration < self.config.iters:
@@ -736,11 +753,15 @@ def _parser():
                    help="reverse-mode checkpoint chunk in steps (default ~sqrt(steps))")
     p.add_argument("--chunk", type=int, default=None, help="scenarios per vmap (default: whole batch)")
     p.add_argument("--dtype", choices=("float64", "float32"), default=None)
-    p.add_argument("--sign", choices=("ste", "tanh", "sat"), default=None,
-                   help=f"sign used in training: ste (true sign forward, tanh derivative), tanh "
-                        f"or sat (smoothed) (default {d.sign})")
+    p.add_argument("--sign", choices=SIGNS, default=None,
+                   help=f"sign used in training: ste (true sign forward, tanh derivative), "
+                        f"ste-step (true-sign step, tanh-step derivative), tanh or sat "
+                        f"(smoothed) (default {d.sign})")
     p.add_argument("--robust", type=float, default=None,
                    help=f"cap per-scenario gradient norms at ROBUST x median (default {d.robust:g})")
+    p.add_argument("--explode", type=float, default=None,
+                   help=f"skip steps whose gradient norm exceeds EXPLODE x the median of the "
+                        f"accepted ones (default {d.explode:g})")
     p.add_argument("--width0", type=float, default=None, help=f"initial tanh width [rad/s] (default {d.width0:g})")
     p.add_argument("--width1", type=float, default=None, help=f"final tanh width [rad/s] (default {d.width1:g})")
     p.add_argument("--delta", default=None,
@@ -758,7 +779,8 @@ def _parser():
         g.add_argument(flag, dest="w_" + field, type=float, default=None,
                        help=f"weight of {field} (default {getattr(w, field):g})")
     g.add_argument("--tau-limit", type=float, default=None,
-                   help="torque limit [N m] above which max |tau| is penalised (default off)")
+                   help=f"torque limit [N m] above which max |tau| is penalised (default "
+                        f"{w.tau_limit:g}; 0: off)")
     from spacejax.sweep import ScenarioDistribution
 
     dd = ScenarioDistribution()
@@ -787,6 +809,7 @@ def _explicit(a) -> dict:
     kw = {}
     for name in ("iters", "batch", "t_final", "dt", "lr", "clip", "seed", "holdout",
                  "holdout_seed", "mode", "checkpoint", "chunk", "dtype", "sign", "robust",
+                 "explode",
                  "width0", "width1", "delta_scenarios"):
         v = getattr(a, name)
         if v is not None:
@@ -795,7 +818,10 @@ def _explicit(a) -> dict:
         kw["delta"] = _pairs(a.delta, "--delta", 2)
     weights = {f: getattr(a, "w_" + f) for _, f in _WEIGHT_FLAGS if getattr(a, "w_" + f) is not None}
     if a.tau_limit is not None:
-        weights["tau_limit"] = a.tau_limit
+        if not (math.isfinite(a.tau_limit) and a.tau_limit >= 0):
+            raise ValueError(f"--tau-limit {a.tau_limit!r} is invalid: must be >= 0 [N m] "
+                             f"(0: no torque penalty)")
+        weights["tau_limit"] = a.tau_limit if a.tau_limit > 0 else None
     if weights:
         kw["weights"] = weights
     dist = {f: getattr(a, "d_" + f) for _, f in _DIST_FLAGS if getattr(a, "d_" + f) is not None}
