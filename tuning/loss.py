@@ -144,11 +144,8 @@ class RolloutSpec:
         return n_steps_for(self.t_final, self.dt)
 
     def controller(self, gains, width=0.05):
-        """The SMFTC of these settings; ``sign="ste"`` gives :class:`STESMFTC`,
-        ``"ste-step"`` :class:`StepSTESMFTC`."""
-        if self.sign == "ste":
-            return ste_smftc(gains, width, v0=self.v0, lam_hat0=self.lam_hat0,
-                             lam_bounds=self.lam_bounds)
+        """The SMFTC of these settings; ``sign="ste"`` is spacejax's straight-through sign
+        (true sign forward, tanh derivative), ``"ste-step"`` :class:`StepSTESMFTC`."""
         if self.sign == "ste-step":
             return step_ste_smftc(gains, width, v0=self.v0, lam_hat0=self.lam_hat0,
                                   lam_bounds=self.lam_bounds)
@@ -157,71 +154,8 @@ class RolloutSpec:
 
 
 # --------------------------------------------------------------------------------------
-# straight-through sign: the true sign forward, the tanh derivative for gradients
+# step-level straight-through estimator (the sign-level one is spacejax's sign="ste")
 # --------------------------------------------------------------------------------------
-
-@jax.custom_jvp
-def ste_sign(S, width):
-    """sgn(S) forward; derivative of tanh(S / width) (a straight-through estimator)."""
-    return jnp.sign(S)
-
-
-@ste_sign.defjvp
-def _ste_sign_jvp(primals, tangents):
-    S, width = primals
-    dS, dw = tangents
-    u = S / width
-    sech2 = 1.0 - jnp.tanh(u) ** 2
-    return jnp.sign(S), sech2 * (dS - u * dw) / width
-
-
-@pytree_dataclass(static=("sign",))
-class STESMFTC(sj.SMFTC):
-    """SMFTC of eqs. (16)-(20) with ``sgn`` replaced by :func:`ste_sign`: trajectories and
-    metrics are those of the true sign, gradients use the tanh boundary layer of width
-    ``sign_width``. Where the sign multiplies a gain (k1 sqrt|S| sgn S, k2 sgn S in v, the
-    adaptation law) the explicit sensitivity keeps the true sign, so the discrete-time
-    chattering the true sign produces enters the gradient.
-
-    Workaround local to tuning/: ``spacejax.smftc`` has no straight-through sign, so the
-    step below repeats ``spacejax.controllers.SMFTC.step`` line by line with that one
-    change (tests check that its trajectories equal the true-sign SMFTC's).
-    """
-
-    def step(self, state, obs, ref, model, dt):
-        from spacejax.controllers import ControlInfo, SMFTCState, safe_sqrt_abs
-        from spacejax.dynamics import inertia_coefficients, joint_trig
-        from spacejax.joint import dbar_and_hbar, inv_sym2
-
-        g = self.gains
-        k1 = jnp.stack([jnp.asarray(g.k11), jnp.asarray(g.k12)])
-        k2 = jnp.stack([jnp.asarray(g.k21), jnp.asarray(g.k22)])
-        qd_r = obs.qd[1:]
-        e = obs.q[1:] - ref.q
-        ed = qd_r - ref.qd
-        S = ed + g.eps * e  # eq. (16)
-        sg = ste_sign(S, jnp.asarray(self.sign_width, S.dtype))
-        E = inertia_coefficients(model)
-        (b11, b12, b22), Hbar = dbar_and_hbar(E, joint_trig(obs.q), qd_r)
-        w = -k1 * safe_sqrt_abs(S) * sg + state.v + ref.qdd - g.eps * ed  # eq. (18)
-        dbar_w = jnp.stack([b11 * w[0] + b12 * w[1], b12 * w[0] + b22 * w[1]])
-        tau = (dbar_w + Hbar @ qd_r) / state.lam_hat
-        v = state.v - 0.5 * dt * k2 * sg  # eq. (19)
-        i11, i12, i22 = inv_sym2(b11, b12, b22)
-        r = jnp.stack([i11 * sg[0] + i12 * sg[1], i12 * sg[0] + i22 * sg[1]])
-        lam_hat = state.lam_hat + dt * g.alpha * g.Gamma * r * tau  # eq. (20)
-        if self.lam_bounds is not None:
-            lam_hat = jnp.clip(lam_hat, self.lam_bounds[0], self.lam_bounds[1])
-        return tau, SMFTCState(v=v, lam_hat=lam_hat), ControlInfo(S=S, lam_hat=state.lam_hat)
-
-
-def ste_smftc(gains, width, *, v0=(0.1, 0.1), lam_hat0=(1.5, 1.5), lam_bounds=(0.1, 2.0)):
-    """:class:`STESMFTC` built (and validated) like ``spacejax.smftc(..., sign="tanh")``."""
-    c = sj.smftc(gains, v0=v0, lam_hat0=lam_hat0, sign="tanh", sign_width=width,
-                 lam_bounds=lam_bounds)
-    return STESMFTC(gains=c.gains, v0=c.v0, lam_hat0=c.lam_hat0, lam_bounds=c.lam_bounds,
-                    sign_width=c.sign_width, sign="ste")
-
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(6,))
 def _step_ste(hard, smooth, state, obs, ref, model, dt):
@@ -242,7 +176,7 @@ def _step_ste_jvp(dt, primals, tangents):
 class StepSTESMFTC:
     """Straight-through at the level of the whole controller step: the true-sign step
     (``hard``) forward, the derivative of the tanh step (``smooth``, same gains) at the same
-    point. Unlike :class:`STESMFTC`, the explicit sensitivities use tanh(S / w) too, so the
+    point. Unlike ``sign="ste"``, the explicit sensitivities use tanh(S / w) too, so the
     chattering that k1 causes under the true sign is invisible to the gradient."""
 
     hard: object

@@ -38,7 +38,7 @@ import optax
 import spacejax as sj
 
 from .loss import LossScales, LossWeights, Objective, RolloutSpec, TERMS, width_schedule
-from .params import (DELTA_FLOOR, N_THETA, THETA_NAMES, check_delta, constrain, describe,
+from .params import (DELTA_FLOOR, THETA_NAMES, check_delta, constrain, describe,
                      from_gains)
 
 PROG = "python -m tuning.optimize"
@@ -634,7 +634,8 @@ def render_report(tuner, doc, rows, checks, figs, extra_sections=None) -> str:
     s = ["# SMFTC gain tuning report", ""]
     s += [f"Run: {c.iters} Adam iterations (lr {c.lr:g}, clip {c.clip:g}) of {c.batch} fresh "
           f"scenarios each, {c.t_final:g} s at dt = {c.dt:g} s ({c.dtype}), gradient mode "
-          f"`{c.mode}`, tanh width {c.width0:g} -> {c.width1:g} rad/s; seeds train {c.seed}, "
+          f"`{c.mode}`, training sign `{c.sign}` with boundary-layer width {c.width0:g} -> "
+          f"{c.width1:g} rad/s; seeds train {c.seed}, "
           f"held-out {c.holdout_seed}.", ""]
     s += ["## Constraint (eq. 32)", "",
           f"delta = ({tuner.delta[0]:.4g}, {tuner.delta[1]:.4g}) "

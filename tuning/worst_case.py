@@ -31,7 +31,7 @@ FAULT_NAMES = ("t_fault_1", "t_fault_2", "lam_1", "lam_2", "ramp_1", "ramp_2")
 
 class WorstCase(NamedTuple):
     z: np.ndarray  # (6,) worst fault found
-    loss: float  # its loss with the tanh sign
+    loss: float  # its loss with the training sign
     loss_hard: float  # and with the true sign
     history: list  # best loss after each ascent step
     lo: np.ndarray
@@ -94,7 +94,11 @@ def worst_fault(objective, theta, *, dist=None, starts: int = 4, steps: int = 8,
     t0 = time.perf_counter()
     spec = objective.spec
     lo, hi = fault_bounds(dist, t_final=spec.t_final, ramp_floor=ramp_floor)
-    vg, _ = _make_fn(objective, objective.weights.tau_limit)
+    cache = objective.__dict__.setdefault("_worst_case_fns", {})
+    key = objective.weights.tau_limit
+    if key not in cache:  # compiled once per objective (paper and tuned gains share it)
+        cache[key] = _make_fn(objective, key)
+    vg, _ = cache[key]
     dt = np.dtype(spec.dtype)
     args = (jnp.asarray(theta, dt), jnp.asarray(lo, dt), jnp.asarray(hi, dt),
             jnp.asarray(objective.delta, dt), jnp.asarray(width, dt),
@@ -175,8 +179,8 @@ def worst_case_report(tuner, *, starts=4, steps=8, log=None) -> dict:
              f"Both joints fail; box: onset [{res['paper'].lo[0]:.3g}, {res['paper'].hi[0]:.3g}] s, "
              f"lam [{res['paper'].lo[2]:.3g}, {res['paper'].hi[2]:.3g}], ramp "
              f"[{res['paper'].lo[4]:.3g}, {res['paper'].hi[4]:.3g}] s; {starts} starts x {steps} "
-             f"steps, tanh width {w:.3g}; nominal robot, paper reference.", "",
-             "| gains | t_fault [s] | lam | ramp [s] | loss (tanh) | loss (true sign) | ITAE (true sign) | status |",
+             f"steps, training sign `{obj.spec.sign}` at width {w:.3g}; nominal robot, paper reference.", "",
+             "| gains | t_fault [s] | lam | ramp [s] | loss (training sign) | loss (true sign) | ITAE (true sign) | status |",
              "|---|---|---|---|---|---|---|---|"]
     for name, r in res.items():
         z = r.z
