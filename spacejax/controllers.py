@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._numerics import matvec
 from ._pytree import check_field, positive_finite, pytree_dataclass, repr_with_units
 from .dynamics import _coriolis_closed, inertia_coefficients, joint_trig, mass_entries
 from .joint import _dbar_entries, dbar_and_hbar, inv_sym2
@@ -150,7 +151,7 @@ class SMFTC:
         # eq. (18) with Dbar (Dbar^-1 Hbar qd_r) = Hbar qd_r, so no inverse is needed here.
         w = -k1 * safe_sqrt_abs(S) * sg + state.v + ref.qdd - g.eps * ed
         dbar_w = jnp.stack([b11 * w[0] + b12 * w[1], b12 * w[0] + b22 * w[1]])
-        tau = (dbar_w + Hbar @ qd_r) / state.lam_hat
+        tau = (dbar_w + matvec(Hbar, qd_r)) / state.lam_hat
         v = state.v - 0.5 * dt * k2 * sg  # eq. (19), forward Euler at the sample rate
         i11, i12, i22 = inv_sym2(b11, b12, b22)
         r = jnp.stack([i11 * sg[0] + i12 * sg[1], i12 * sg[0] + i22 * sg[1]])
@@ -232,7 +233,7 @@ class CTC:
         c1, _, c2, _, c12, _ = trig
         d00, d01, d02, *_ = mass_entries(E, c1, c12, c2)
         b11, b12, b22 = _dbar_entries(E, c1, c12, c2)
-        hqd = _coriolis_closed(E, trig, qd) @ qd
+        hqd = matvec(_coriolis_closed(E, trig, qd), qd)
         cbar = hqd[1:] - jnp.stack([d01, d02]) * (hqd[0] / d00)  # eq. (12)
         a = ref.qdd - self.kv * ed - self.kp * e
         tau = jnp.stack([b11 * a[0] + b12 * a[1], b12 * a[0] + b22 * a[1]]) + cbar  # eq. (37)

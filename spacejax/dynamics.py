@@ -106,11 +106,21 @@ def coriolis_entries(E, trig, qd):
     return h00, h01, h02, h10, h11, h12, h20, h21, h22
 
 
-def accelerations(E, trig, qd, tau):
+def accelerations(E, trig, qd, tau, bar=None):
     """qdd as a tuple of three scalars from shared trig values (the rollout's hot path).
 
-    qd: three joint-rate scalars; tau: two torque scalars reaching the joints.
+    qd: three joint-rate scalars; tau: two torque scalars reaching the joints. ``bar``
+    (optional, identity) is applied to the adjugate of D and the right-hand side before the
+    final products, so that a compiler does not recompute them for each of the 3 outputs.
     """
+    if bar is not None:
+        c1, _, c2, _, c12, _ = trig
+        h = coriolis_entries(E, trig, qd)
+        w0, w1, w2 = qd
+        r = (-(h[0] * w0 + h[1] * w1 + h[2] * w2), tau[0] - (h[3] * w0 + h[4] * w1 + h[5] * w2),
+             tau[1] - (h[6] * w0 + h[7] * w1))
+        adj, r = bar((_adjugate3(*mass_entries(E, c1, c12, c2)), r))
+        return _adj_solve(adj, r)
     c1, _, c2, _, c12, _ = trig
     h = coriolis_entries(E, trig, qd)
     w0, w1, w2 = qd
@@ -163,8 +173,7 @@ def coriolis_matrix(robot: RobotParams, q, qd, *, method: str = "closed"):
     return _coriolis_closed(inertia_coefficients(robot), joint_trig(q), qd)
 
 
-def solve_sym3(d00, d01, d02, d11, d12, d22, r, stack=True):
-    """Solve the symmetric 3x3 system D x = r by the adjugate (no pivoting: D is SPD)."""
+def _adjugate3(d00, d01, d02, d11, d12, d22):
     a00 = d11 * d22 - d12 * d12
     a01 = d02 * d12 - d01 * d22
     a02 = d01 * d12 - d02 * d11
@@ -172,10 +181,20 @@ def solve_sym3(d00, d01, d02, d11, d12, d22, r, stack=True):
     a12 = d01 * d02 - d00 * d12
     a22 = d00 * d11 - d01 * d01
     inv_det = 1.0 / (d00 * a00 + d01 * a01 + d02 * a02)
+    return a00, a01, a02, a11, a12, a22, inv_det
+
+
+def _adj_solve(adj, r):
+    a00, a01, a02, a11, a12, a22, inv_det = adj
     r0, r1, r2 = r[0], r[1], r[2]
-    x = ((a00 * r0 + a01 * r1 + a02 * r2) * inv_det,
-         (a01 * r0 + a11 * r1 + a12 * r2) * inv_det,
-         (a02 * r0 + a12 * r1 + a22 * r2) * inv_det)
+    return ((a00 * r0 + a01 * r1 + a02 * r2) * inv_det,
+            (a01 * r0 + a11 * r1 + a12 * r2) * inv_det,
+            (a02 * r0 + a12 * r1 + a22 * r2) * inv_det)
+
+
+def solve_sym3(d00, d01, d02, d11, d12, d22, r, stack=True):
+    """Solve the symmetric 3x3 system D x = r by the adjugate (no pivoting: D is SPD)."""
+    x = _adj_solve(_adjugate3(d00, d01, d02, d11, d12, d22), r)
     return jnp.stack(x) if stack else x
 
 

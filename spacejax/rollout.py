@@ -133,7 +133,8 @@ def _rk4(E, fault, x: PlantState, tau, t, dt, bar):
     def f(q, w, tt):
         trig = bar(joint_trig(q))
         lam = fault_gains(fault, tt)
-        return bar((w, accelerations(E, trig, w, (lam[0] * tau[0], lam[1] * tau[1]))))
+        return bar((w, accelerations(E, trig, w, (lam[0] * tau[0], lam[1] * tau[1]),
+                                     bar=bar)))
 
     def axpy(y, a, k):
         return tuple(yi + a * ki for yi, ki in zip(y, k))

@@ -933,6 +933,32 @@ def _request_reproducible_cpu() -> str:
     return "fma-free"
 
 
+def _cpu_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def _request_cpu_devices(n: int) -> str:
+    """Ask XLA for ``n`` host (CPU) devices, so that run_sweep's shard_map runs one shard per
+    core (measured ~2x on 2 cores against one device whose kernels XLA splits over threads);
+    returns a note for summary.json. Harmless on GPU hosts (the sweep uses the default
+    backend's devices)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags:
+        return "user XLA_FLAGS"
+    try:
+        from jax._src import xla_bridge
+
+        if xla_bridge.backends_are_initialized():
+            return "JAX already initialised: not applied"
+    except Exception:  # pragma: no cover - private API moved
+        return "unknown JAX state: not applied"
+    os.environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={n}").strip()
+    return f"{n} host devices"
+
+
 class _UsageError(Exception):
     pass
 
@@ -973,6 +999,9 @@ def _parser():
                    help="also compute the (lam1, lam2) envelope of smftc, smftc-literal, ctc")
     p.add_argument("--grid-size", type=int, default=10, help="grid cells per axis (default 10)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--cpu-devices", type=int, default=None,
+                   help="host devices to shard each chunk over on CPU (default: the number "
+                        "of cores this process may use; 1 turns sharding off)")
     p.add_argument("--allow-fma", action="store_true",
                    help=f"do not add {REPRODUCIBLE_XLA_FLAG} to XLA_FLAGS (a little faster on "
                         f"CPU, but results then change in the last bits, amplified by the "
@@ -1066,6 +1095,8 @@ def main(argv=None) -> int:
             raise ValueError(f"--worst {a.worst} is invalid: must be >= 0")
         if a.grid_size < 1:
             raise ValueError(f"--grid-size {a.grid_size} is invalid: must be >= 1")
+        if a.cpu_devices is not None and a.cpu_devices < 1:
+            raise ValueError(f"--cpu-devices {a.cpu_devices} is invalid: must be >= 1")
         if a.worst_key not in Metrics._fields:
             raise ValueError(f"--worst-key {a.worst_key!r} is invalid: must be one of "
                              f"{', '.join(Metrics._fields)}")
@@ -1101,6 +1132,7 @@ def main(argv=None) -> int:
         return int(e.code or 0)
 
     cpu_mode = "fma allowed" if a.allow_fma else _request_reproducible_cpu()
+    cpu_devices = _request_cpu_devices(a.cpu_devices or _cpu_count())
     jax.config.update("jax_enable_x64", True)  # sample in float64; the rollout uses --dtype
     if float(dist.onset_max) >= a.t_final:
         print(f"spacejax.sweep: note: fault onsets up to {float(dist.onset_max):g} s reach past "
@@ -1163,6 +1195,7 @@ def main(argv=None) -> int:
         gains_used = {f.name: float(getattr(controller.gains, f.name))
                       for f in dataclasses.fields(SMFTCGains)}
     config = {**res.config, "n": a.n, "seed": a.seed, "cpu_codegen": cpu_mode,
+              "cpu_devices": cpu_devices,
               "xla_flags": os.environ.get("XLA_FLAGS", ""), "gains": gains_used,
               "distribution": dist.to_dict()}
     summary = {"config": config, "summary": res.summary(),

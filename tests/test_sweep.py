@@ -322,6 +322,7 @@ def test_cli_small_run_writes_csv_json_figures(tmp_path, capsys):
     ["--gains", "does-not-exist.json"],
     ["--controller", "ctc", "--gains", "GAINS"],
     ["--bogus"],
+    ["--cpu-devices", "0"],
     [],  # no --out
 ])
 def test_cli_bad_options_exit_2_with_one_line(argv, tmp_path, capsys):
@@ -336,6 +337,18 @@ def test_cli_bad_options_exit_2_with_one_line(argv, tmp_path, capsys):
     lines = cap.err.strip().splitlines()
     assert len(lines) == 1 and "error" in lines[0] and "Traceback" not in cap.err, cap.err
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_shards_over_requested_cpu_devices(tmp_path):
+    # a fresh process: the host-device count must be set before JAX starts
+    out = tmp_path / "o"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    r = subprocess.run([sys.executable, "-m", "spacejax.sweep", "--n", "4", "--t-final", "0.2",
+                        "--worst", "0", "--cpu-devices", "2", "--quiet", "--out", str(out)],
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["config"]["n_devices"] == 2 and s["config"]["cpu_devices"] == "2 host devices"
 
 
 def test_cli_existing_out_dir_needs_force(tmp_path, capsys):
