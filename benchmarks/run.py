@@ -397,9 +397,11 @@ def render(res: dict) -> str:
           f"- CPUs: {m['cpu_count']} ({m.get('cpus_usable')} usable), {m.get('cpu_model')}",
           f"- dtypes: {', '.join(m['dtypes'])}; git: {m.get('git')}",
           f"- load average (1, 5, 15 min) at start {m.get('load_avg_start')}, at end {m.get('load_avg_end')}"
+          # only the load at the start says whether others used the machine: the end value
+          # includes this run's own workers
           + ("  **machine was loaded: timings are pessimistic**"
-             if m.get("load_avg_start") and max(m["load_avg_start"][0], (m.get("load_avg_end") or [0])[0])
-             > 0.5 * (m.get("cpus_usable") or 1) else ""),
+             if m.get("load_avg_start") and m["load_avg_start"][0] > 0.5 * (m.get("cpus_usable") or 1)
+             else ""),
           f"- wall time {res.get('wall_s', 0):.0f} s; figures: median of repeats after a warm-up call; "
           "compile time apart", ""]
     tp = res.get("throughput")

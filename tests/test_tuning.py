@@ -245,6 +245,19 @@ def test_non_finite_gradient_is_skipped_not_applied(scen):
     assert any("skipped" in m for m in logs)
 
 
+def test_train_set_cycles_through_fixed_scenarios():
+    def lams(cfg, it):
+        return np.asarray(optimize.Tuner(cfg, None).batch(it).fault.lam)
+
+    fixed = optimize.TuneConfig(batch=2, train_set=4, holdout=0)
+    assert np.array_equal(lams(fixed, 0), lams(fixed, 2))  # period train_set / batch
+    assert not np.array_equal(lams(fixed, 0), lams(fixed, 1))
+    assert optimize.TuneConfig(batch=2, holdout=0).training_set_size() == 8  # default 4 batches
+    fresh = optimize.TuneConfig(batch=2, train_set=0, holdout=0)
+    assert np.array_equal(lams(fresh, 0), lams(fixed, 0))  # same seed, same first batch
+    assert not np.array_equal(lams(fresh, 2), lams(fixed, 2))
+
+
 # --------------------------------------------------------------------------- CLI
 
 def _err_line(capsys):
@@ -256,7 +269,7 @@ def _err_line(capsys):
     ["--delta", "0.1"], ["--delta", "a,b"], ["--lr", "nan"], ["--mode", "sideways"],
     ["--lam-min", "0"], ["--onset-min", "5", "--onset-max", "1"], ["--w-itae", "-1"],
     ["--width0", "0.001", "--width1", "0.01"], ["--bogus"], ["--p-fail", "1,2"],
-    ["--checkpoint", "7"],
+    ["--checkpoint", "7"], ["--train-set", "3"], ["--train-set", "-1"],
 ])
 def test_bad_options_exit_2_with_one_line(tmp_path, capsys, extra):
     rc = optimize.main(["--out", str(tmp_path / "o"), *CLI, *extra])

@@ -67,7 +67,7 @@ class LossWeights:
     itae: float = 1.0
     lam: float = 0.3
     effort: float = 0.05
-    chattering: float = 0.3
+    chattering: float = 0.4
     last: float = 0.0
     tau: float = 3.0
     tau_limit: float | None = 200.0

@@ -6,8 +6,10 @@ Pipeline (:func:`tune`):
    (:func:`tuning.delta.estimate_delta`, floored at 0.05);
 2. theta0 from the paper gains under eq. (32) (:func:`tuning.params.from_gains`);
 3. loss scales from the first training batch at theta0 (:meth:`tuning.loss.Objective.calibrate`);
-4. ``iters`` Adam steps (gradient clipping by global norm) on fresh batches of ``batch``
-   scenarios (iteration i uses scenarios i*batch .. (i+1)*batch-1 of the training seed),
+4. ``iters`` Adam steps (gradient clipping by global norm) on batches of ``batch``
+   scenarios cycled through a fixed training set of ``train_set`` (default 4 x batch)
+   scenarios of the training seed (``train_set=0``: fresh scenarios i*batch ..
+   (i+1)*batch-1 at iteration i),
    with the tanh boundary-layer width shrinking geometrically from ``width0`` to ``width1``;
    a non-finite loss or gradient is logged and the update skipped. After every iteration
    theta, the optax state and the history are checkpointed in the output directory, so
@@ -55,6 +57,11 @@ FIGURES = {"loss": "loss_curve.png", "case52": "case52_before_after.png",
 # configuration
 # --------------------------------------------------------------------------------------
 
+#: default training set: this many batches, cycled (measured: a fixed set lowers the
+#: gradient noise that made fresh-batch runs wander; docs/tuning.md section 5)
+TRAIN_SET_BATCHES = 4
+
+
 @dataclasses.dataclass
 class TuneConfig:
     """Everything that defines a tuning run (JSON-able; saved as config.json).
@@ -73,6 +80,9 @@ class TuneConfig:
       delta: (2,) or None to estimate it from ``delta_scenarios`` rollouts (floor
         ``delta_floor``).
       holdout: held-out scenarios for the final validation (0: skip).
+      train_set: size of the fixed training set cycled through in batches (a multiple of
+        ``batch``: the same scenarios every ``train_set / batch`` iterations); None (the
+        default) means 4 x batch; 0 draws fresh scenarios at every iteration.
       v0, lam_hat0, lam_bounds: SMFTC initial state and projection (spacejax defaults).
     """
 
@@ -100,6 +110,7 @@ class TuneConfig:
     delta_floor: float = DELTA_FLOOR
     delta_scenarios: int = 4
     holdout: int = 1000
+    train_set: int | None = None
     v0: tuple = (0.1, 0.1)
     lam_hat0: tuple = (1.5, 1.5)
     lam_bounds: tuple | None = (0.1, 2.0)
@@ -108,6 +119,10 @@ class TuneConfig:
         if self.holdout_seed is None:
             self.holdout_seed = int(self.seed) + 10007
         self.validate()
+
+    def training_set_size(self) -> int:
+        """Scenarios in the cycled training set (0: fresh scenarios every iteration)."""
+        return TRAIN_SET_BATCHES * self.batch if self.train_set is None else int(self.train_set)
 
     # -- validation ---------------------------------------------------------------------
     def validate(self):
@@ -124,6 +139,11 @@ class TuneConfig:
         pos_int("iters", 0)
         pos_int("batch")
         pos_int("holdout", 0)
+        if self.train_set is not None:
+            pos_int("train_set", 0)
+            if self.train_set % self.batch:
+                raise ValueError(f"train_set = {self.train_set!r} is invalid: must be 0 or a "
+                                 f"multiple of batch ({self.batch})")
         pos_int("delta_scenarios", 1)
         for n in ("t_final", "dt", "lr", "clip", "width0", "width1", "delta_floor"):
             pos_float(n)
@@ -281,7 +301,9 @@ class Tuner:
         from spacejax.sweep import sample_scenarios
 
         c = self.config
-        return sample_scenarios(c.seed, c.batch, c.distribution(), start=it * c.batch)
+        n = c.training_set_size()
+        start = it * c.batch if n == 0 else (it * c.batch) % n
+        return sample_scenarios(c.seed, c.batch, c.distribution(), start=start)
 
     def width(self, it: int) -> float:
         c = self.config
@@ -561,7 +583,7 @@ def _figures(out, tuner, trajs, values):
     try:
         fig = plots.plot_loss_curve({"train loss": [r["loss"] if r["loss"] is not None else np.nan
                                                      for r in tuner.history]},
-                                    title="training loss (fresh batch each iteration)")
+                                    title="training loss per iteration (its batch of the training set)")
         plots.save_figure(fig, os.path.join(out, FIGURES["loss"]))
         made["loss"] = FIGURES["loss"]
     except ValueError:
@@ -632,8 +654,11 @@ def render_report(tuner, doc, rows, checks, figs, extra_sections=None) -> str:
     h = tuner.history
     L = [r["loss"] for r in h if r["loss"] is not None]
     s = ["# SMFTC gain tuning report", ""]
-    s += [f"Run: {c.iters} Adam iterations (lr {c.lr:g}, clip {c.clip:g}) of {c.batch} fresh "
-          f"scenarios each, {c.t_final:g} s at dt = {c.dt:g} s ({c.dtype}), gradient mode "
+    n_set = c.training_set_size()
+    data = (f"{c.batch} fresh scenarios each" if n_set == 0 else
+            f"{c.batch} scenarios each, cycled through a fixed training set of {n_set}")
+    s += [f"Run: {c.iters} Adam iterations (lr {c.lr:g}, clip {c.clip:g}) of {data}, "
+          f"{c.t_final:g} s at dt = {c.dt:g} s ({c.dtype}), gradient mode "
           f"`{c.mode}`, training sign `{c.sign}` with boundary-layer width {c.width0:g} -> "
           f"{c.width1:g} rad/s; seeds train {c.seed}, "
           f"held-out {c.holdout_seed}.", ""]
@@ -740,6 +765,9 @@ def _parser():
                    help="small smoke run (10 s horizon at 2 ms, 4 x 4 scenarios, 64 held out)")
     p.add_argument("--iters", type=int, default=None, help=f"Adam iterations (default {d.iters})")
     p.add_argument("--batch", type=int, default=None, help=f"scenarios per iteration (default {d.batch})")
+    p.add_argument("--train-set", type=int, default=None,
+                   help="cycle through a fixed training set of this many scenarios (a multiple "
+                        "of --batch; default 4 x --batch; 0: fresh scenarios at every iteration)")
     p.add_argument("--t-final", type=float, default=None, help=f"horizon [s] (default {d.t_final:g})")
     p.add_argument("--dt", type=float, default=None, help=f"step [s] (default {d.dt:g})")
     p.add_argument("--lr", type=float, default=None, help=f"Adam learning rate (default {d.lr:g})")
@@ -811,7 +839,7 @@ def _explicit(a) -> dict:
     for name in ("iters", "batch", "t_final", "dt", "lr", "clip", "seed", "holdout",
                  "holdout_seed", "mode", "checkpoint", "chunk", "dtype", "sign", "robust",
                  "explode",
-                 "width0", "width1", "delta_scenarios"):
+                 "width0", "width1", "delta_scenarios", "train_set"):
         v = getattr(a, name)
         if v is not None:
             kw[name] = v
