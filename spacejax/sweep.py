@@ -914,23 +914,29 @@ def figure_worst(traj, scenario: dict, title: str):
 REPRODUCIBLE_XLA_FLAG = "--xla_cpu_max_isa=AVX"
 
 
-def _request_reproducible_cpu() -> str:
-    """Add REPRODUCIBLE_XLA_FLAG to XLA_FLAGS if that can still take effect; returns a note
-    for summary.json ("fma-free", "user XLA_FLAGS", or why not)."""
+def _add_xla_flag(flag: str, key: str) -> str | None:
+    """Append ``flag`` to XLA_FLAGS unless the user's XLA_FLAGS mention ``key`` or JAX has
+    started (then it could no longer take effect); None when added, else the reason."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_max_isa" in flags:
+    if key in flags:
         return "user XLA_FLAGS"
-    if platform.machine().lower() not in ("x86_64", "amd64"):
-        return "not x86: flag not applied"
     try:
         from jax._src import xla_bridge
 
         if xla_bridge.backends_are_initialized():
-            return "JAX already initialised: flag not applied"
+            return "JAX already initialised: not applied"
     except Exception:  # pragma: no cover - private API moved
-        return "unknown JAX state: flag not applied"
-    os.environ["XLA_FLAGS"] = (flags + " " + REPRODUCIBLE_XLA_FLAG).strip()
-    return "fma-free"
+        return "unknown JAX state: not applied"
+    os.environ["XLA_FLAGS"] = (flags + " " + flag).strip()
+    return None
+
+
+def _request_reproducible_cpu() -> str:
+    """Add REPRODUCIBLE_XLA_FLAG to XLA_FLAGS if that can still take effect; returns a note
+    for summary.json ("fma-free", "user XLA_FLAGS", or why not)."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return "not x86: flag not applied"
+    return _add_xla_flag(REPRODUCIBLE_XLA_FLAG, "xla_cpu_max_isa") or "fma-free"
 
 
 def _cpu_count() -> int:
@@ -942,21 +948,11 @@ def _cpu_count() -> int:
 
 def _request_cpu_devices(n: int) -> str:
     """Ask XLA for ``n`` host (CPU) devices, so that run_sweep's shard_map runs one shard per
-    core (measured ~2x on 2 cores against one device whose kernels XLA splits over threads);
+    core (measured 1.8x for the rollout at batch 1024 on 2 cores against one device);
     returns a note for summary.json. Harmless on GPU hosts (the sweep uses the default
     backend's devices)."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" in flags:
-        return "user XLA_FLAGS"
-    try:
-        from jax._src import xla_bridge
-
-        if xla_bridge.backends_are_initialized():
-            return "JAX already initialised: not applied"
-    except Exception:  # pragma: no cover - private API moved
-        return "unknown JAX state: not applied"
-    os.environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={n}").strip()
-    return f"{n} host devices"
+    return (_add_xla_flag(f"--xla_force_host_platform_device_count={n}",
+                          "xla_force_host_platform_device_count") or f"{n} host devices")
 
 
 class _UsageError(Exception):
