@@ -48,7 +48,14 @@ def _setup():
 
 def _device_info(jax):
     d = jax.local_devices()
-    return {"n_devices": len(d), "platform": d[0].platform, "device_kind": d[0].device_kind}
+    try:
+        from spacejax import _xla
+
+        xla = _xla.state
+    except ImportError:  # pragma: no cover
+        xla = "?"
+    return {"n_devices": len(d), "platform": d[0].platform, "device_kind": d[0].device_kind,
+            "xla_setting": xla}
 
 
 # --------------------------------------------------------------------------------------

@@ -99,8 +99,15 @@ TARGETS = dict(f64_rate=8e6, f32_factor=2.0, grad_factor=8.0, grad_mem_bytes=1 *
 # subprocess plumbing
 # --------------------------------------------------------------------------------------
 
-def _env(devices: int) -> dict:
+#: throughput rows: "spacejax" (its XLA setting, spacejax._xla) or "xla-default" (opted out)
+XLA_MODES = ("spacejax", "xla-default")
+
+
+def _env(devices: int, xla: str = "spacejax") -> dict:
     env = dict(os.environ)
+    env.pop("SPACEJAX_XLA_DEFAULTS", None)
+    if xla == "xla-default":
+        env["SPACEJAX_XLA_DEFAULTS"] = "1"
     flags = re.sub(r"--xla_force_host_platform_device_count=\S+", "", env.get("XLA_FLAGS", "")).split()
     env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={int(devices)}"])
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
@@ -113,7 +120,8 @@ def run_task(task: dict, *, devices=1, timeout_s=3600, log=None) -> dict:
     t0 = time.perf_counter()
     try:
         cp = subprocess.run([sys.executable, "-m", "benchmarks._worker", json.dumps(task)],
-                            cwd=str(ROOT), env=_env(devices), capture_output=True, text=True,
+                            cwd=str(ROOT), env=_env(devices, task.get("xla", "spacejax")),
+                            capture_output=True, text=True,
                             timeout=timeout_s)
     except subprocess.TimeoutExpired:
         return {"ok": False, "error": f"timed out after {timeout_s} s", "wall_s": timeout_s}
@@ -147,11 +155,13 @@ def build_tasks(cfg: dict, sections) -> list:
     dt, seed, eng = cfg["dt"], cfg["seed"], cfg.get("engine", "auto")
     if "throughput" in sections:
         tp = cfg["throughput"]
-        for d in cfg["devices"]:
-            out.append(("throughput", d, dict(task="throughput", devices=d, controllers=cfg["controllers"],
-                                              dtypes=cfg["dtypes"], batches=tp["batches"],
-                                              t_final=tp["t_final"], dt=dt, repeats=tp["repeats"],
-                                              seed=seed, engine=eng, budget_s=tp.get("budget_s"))))
+        for xla in cfg.get("xla_modes", XLA_MODES[:1]):
+            for d in cfg["devices"]:
+                out.append(("throughput", d, dict(task="throughput", devices=d, controllers=cfg["controllers"],
+                                                  dtypes=cfg["dtypes"], batches=tp["batches"],
+                                                  t_final=tp["t_final"], dt=dt, repeats=tp["repeats"],
+                                                  seed=seed, engine=eng, budget_s=tp.get("budget_s"),
+                                                  xla=xla)))
     if "baselines" in sections:
         b = cfg["baselines"]
         out.append(("baselines", 1, dict(task="baselines", controllers=b["controllers"], dt=dt,
@@ -239,8 +249,25 @@ def _load():
 # targets and derived figures
 # --------------------------------------------------------------------------------------
 
-def _rows_ok(rows):
-    return [r for r in rows if "median_s" in r]
+def _rows_ok(rows, xla="spacejax"):
+    """Measured rows of one XLA mode (targets and speed-ups use spacejax's own setting)."""
+    return [r for r in rows if "median_s" in r and r.get("xla", "spacejax") == xla]
+
+
+def xla_speedups(rows) -> list:
+    """spacejax's XLA setting against XLA's default, for each configuration measured both ways."""
+    old = {(r["controller"], r["dtype"], r["devices"], r["batch"]): r
+           for r in _rows_ok(rows, "xla-default")}
+    out = []
+    for r in _rows_ok(rows):
+        o = old.get((r["controller"], r["dtype"], r["devices"], r["batch"]))
+        if o:
+            out.append({"controller": r["controller"], "dtype": r["dtype"], "devices": r["devices"],
+                        "batch": r["batch"], "xla_default_steps_per_s": o["steps_per_s"],
+                        "spacejax_steps_per_s": r["steps_per_s"],
+                        "speedup": r["steps_per_s"] / o["steps_per_s"],
+                        "compile_s": r.get("compile_s"), "xla_default_compile_s": o.get("compile_s")})
+    return out
 
 
 def _best(rows, ctrl, dtype, devices, min_batch=0, exact=None):
@@ -358,7 +385,7 @@ def derive(results: dict) -> dict:
             add(f"no recompilation: {r['entry']}, 2nd call with new values",
                 f"{r['n_compiles_second']} compilations", r["n_compiles_second"] == 0,
                 ", ".join(r.get("recompiled", [])))
-    return {"targets": targets, "speedups": speedups}
+    return {"targets": targets, "speedups": speedups, "xla_speedups": xla_speedups(tp)}
 
 
 # --------------------------------------------------------------------------------------
@@ -410,12 +437,23 @@ def render(res: dict) -> str:
         rows = []
         for r in tp:
             state = r.get("error") or r.get("skipped") or ""
-            rows.append([r["controller"], r["dtype"], r["devices"], r["batch"],
+            rows.append([r["controller"] + (" (XLA default)" if r.get("xla") == "xla-default" else ""),
+                         r["dtype"], r["devices"], r["batch"],
                          f"{r['t_final']:g} s / {r['n_steps']}", r.get("compile_s"), r.get("median_s"),
                          f"{r['steps_per_s']:.3g}" if "steps_per_s" in r else "-",
                          r.get("engine", "-"), state])
         L += _table(["controller", "dtype", "devices", "batch", "horizon / steps", "compile [s]",
                      "median [s]", "scenario-steps/s", "engine", "note"], rows) + [""]
+        xs = res.get("derived", {}).get("xla_speedups", [])
+        if xs:
+            L += ["spacejax's XLA setting (one compiled function per rollout loop, see "
+                  "`spacejax/_xla.py`) against XLA's default (`SPACEJAX_XLA_DEFAULTS=1`), same run:", ""]
+            L += _table(["controller", "dtype", "devices", "batch", "XLA default steps/s",
+                         "spacejax steps/s", "speed-up", "compile [s] default / spacejax"],
+                        [[x["controller"], x["dtype"], x["devices"], x["batch"],
+                          f"{x['xla_default_steps_per_s']:.3g}", f"{x['spacejax_steps_per_s']:.3g}",
+                          f"{x['speedup']:.2f}x", f"{_g(x['xla_default_compile_s'])} / {_g(x['compile_s'])}"]
+                         for x in xs]) + [""]
         if res.get("figure"):
             L += [f"![throughput vs batch]({res['figure']})", ""]
     bl = res.get("baselines")
@@ -574,6 +612,12 @@ def figure(res: dict, path: Path):
             ax.plot([r["batch"] for r in rr], [r["steps_per_s"] for r in rr], "o-" if dt_ == "float64" else "s--",
                     color=f"C{dev - 1}", alpha=1.0 if dt_ == "float64" else 0.7,
                     label=f"spacejax {dt_}, {dev} device{'s' if dev > 1 else ''}")
+        old = _rows_ok(res.get("throughput") or [], "xla-default")
+        for dt_, dev in sorted({(r["dtype"], r["devices"]) for r in old if r["controller"] == c}):
+            rr = sorted([r for r in old if r["controller"] == c and r["dtype"] == dt_ and r["devices"] == dev],
+                        key=lambda r: r["batch"])
+            ax.plot([r["batch"] for r in rr], [r["steps_per_s"] for r in rr], "x:", color=f"C{dev - 1}",
+                    alpha=0.45, lw=1, label=f"XLA default {dt_}, {dev} device{'s' if dev > 1 else ''}")
         b = bl.get(c)
         if b:
             v = sorted(b["vectorised"], key=lambda x: x["batch"])
@@ -649,6 +693,9 @@ def parser():
     p.add_argument("--loss", choices=("auto", "tuning", "local"), default="auto",
                    help="gradient-section loss: the tuning package's (auto: when importable) or a "
                         "local mean post-fault ITAE")
+    p.add_argument("--compare-xla", action="store_true",
+                   help="also measure throughput with XLA's default CPU runtime "
+                        "(SPACEJAX_XLA_DEFAULTS=1), for the speed-up of spacejax's XLA setting")
     p.add_argument("--jobs", type=int, default=None,
                    help="worker processes at once (default 1; >1 only for smoke runs: they share CPUs)")
     p.add_argument("--seed", type=int, default=None)
@@ -696,6 +743,7 @@ def configure(a) -> dict:
     if a.jobs is not None:
         cfg["jobs"] = max(1, a.jobs)
     cfg["engine"] = a.engine
+    cfg["xla_modes"] = list(XLA_MODES if a.compare_xla else XLA_MODES[:1])
     cfg["loss"] = a.loss
     n = cfg["throughput"]["t_final"] / cfg["dt"]
     if abs(n - round(n)) > 1e-9 or round(n) < 1:
@@ -814,6 +862,8 @@ def main(argv=None) -> int:
                                      + (f", mode {task['mode']}" if "mode" in task else "")
                                      + f"): {r.get('error')}" + (f"\n{r['stderr_tail']}" if r.get("stderr_tail") else ""))
         if sec == "throughput":
+            for row in r.get("rows", []):
+                row.update(xla=task["xla"], xla_setting=r.get("xla_setting"))
             results.setdefault("throughput", []).extend(r.get("rows", []))
             for row in r.get("rows", []):
                 if row.get("n_devices_used") not in (None, dev):

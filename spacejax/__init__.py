@@ -2,6 +2,11 @@
 joint-actuator gain faults and the adaptive sliding-mode fault-tolerant controller
 (SMFTC) of Lei & Chen."""
 
+# before anything can start JAX: one compiled function per rollout loop on CPU (see _xla)
+from . import _xla
+
+_xla.request_small_loop_kernels()
+
 from .dynamics import (angular_momentum, coriolis_matrix, energy, forward_dynamics,
                        inertia_coefficients, kinetic_energy, mass_matrix)
 from .joint import JointModel, base_rate, joint_accelerations, joint_inertia, joint_model

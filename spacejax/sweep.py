@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from . import _xla
 from ._pytree import check_field, is_concrete, pytree_dataclass
 from .controllers import SMFTCGains, ctc, smftc
 from .faults import FaultScenario
@@ -505,9 +506,11 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
       window, lam_band, bounds: passed to simulate().
       success_tol: success = status ok and max over joints of rms_error_last < success_tol.
 
-    Results do not depend on ``chunk_size`` (bit for bit) or on the number of devices (to
-    rounding: XLA compiles the multi-device program slightly differently, about 1e-16
-    relative in float64 and 1e-7 in float32).
+    Results do not depend on ``chunk_size`` or on the number of devices: bit for bit with
+    FMA-free code (:data:`REPRODUCIBLE_XLA_FLAG`, the CLI's default on x86); with XLA's
+    default code generation, to rounding (XLA and LLVM contract a * b + c into FMAs
+    differently for other shapes: about 1e-16 relative in float64 and 1e-7 in float32 at
+    first, which the hard-sign sliding mode can amplify over long runs, see docs/sweeps.md).
     """
     if not isinstance(scenarios, Scenarios):
         raise ValueError(f"scenarios = {scenarios!r} is invalid: must be Scenarios")
@@ -1191,7 +1194,7 @@ def main(argv=None) -> int:
         gains_used = {f.name: float(getattr(controller.gains, f.name))
                       for f in dataclasses.fields(SMFTCGains)}
     config = {**res.config, "n": a.n, "seed": a.seed, "cpu_codegen": cpu_mode,
-              "cpu_devices": cpu_devices,
+              "cpu_devices": cpu_devices, "xla_small_loop_kernels": _xla.state,
               "xla_flags": os.environ.get("XLA_FLAGS", ""), "gains": gains_used,
               "distribution": dist.to_dict()}
     summary = {"config": config, "summary": res.summary(),

@@ -142,7 +142,7 @@ def test_smoke_profile_end_to_end(tmp_path):
     table is printed, JSON + Markdown + PNG are written, nothing is overwritten without
     --force. The gradient, compile and tuning sections are in the slow test below."""
     cp = _run(["--profile", "smoke", "--out", str(tmp_path), "--name", "smoke", "--quiet",
-               "--only", "throughput,baselines"])
+               "--only", "throughput,baselines", "--compare-xla"])
     assert cp.returncode == 0, cp.stderr[-3000:]
     assert "# spacejax benchmarks: profile `smoke`" in cp.stdout
     for sec in ("## 1.", "## 2.", "## Targets"):
@@ -154,6 +154,13 @@ def test_smoke_profile_end_to_end(tmp_path):
     for key in ("date", "jax", "device", "cpu_count", "dtypes"):
         assert res["meta"][key], key
     tp = res["throughput"]
+    # --compare-xla: each configuration also with XLA's default (spacejax's setting opted out)
+    assert {r["xla"] for r in tp} == {"spacejax", "xla-default"}
+    for r in tp:
+        assert r["xla_setting"] == ("applied" if r["xla"] == "spacejax"
+                                    else "SPACEJAX_XLA_DEFAULTS set: not applied"), r
+    assert len(res["derived"]["xla_speedups"]) == len(tp) // 2
+    assert "XLA default" in cp.stdout
     assert {r["devices"] for r in tp} == {1, 2}
     assert all(r["steps_per_s"] > 0 and r["compile_s"] >= 0 for r in tp)
     assert all(r["n_devices_used"] == r["devices"] for r in tp)

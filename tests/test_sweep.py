@@ -28,10 +28,13 @@ DIST = dict(onset_min=0.2, onset_max=1.5, ramp_min=0.1, ramp_max=0.5)
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _metrics_equal(a, b, idx_a=slice(None), idx_b=slice(None), rtol=0.0, atol=0.0):
+def _metrics_equal(a, b, idx_a=slice(None), idx_b=slice(None), rtol=0.0, atol=0.0,
+                   momentum_atol=0.0):
     for name, x, y in zip(sj.Metrics._fields, a, b):
         x, y = np.asarray(x)[idx_a], np.asarray(y)[idx_b]
-        if rtol == 0 and atol == 0:
+        if name == "max_momentum" and momentum_atol:
+            np.testing.assert_allclose(x, y, rtol=0, atol=momentum_atol, err_msg=name)
+        elif rtol == 0 and atol == 0:
             np.testing.assert_array_equal(x, y, err_msg=name)
         else:
             np.testing.assert_allclose(x, y, rtol=rtol, atol=atol, err_msg=name)
@@ -140,7 +143,10 @@ def test_chunk_size_does_not_change_results(scenarios, result):
     small = sw.run_sweep(scenarios, "smftc", t_final=T, dt=DT, chunk_size=1)  # 2 per device
     assert small.config["chunk_size"] == 2 * len(jax.local_devices())
     assert small.config["n_chunks"] == -(-6 // small.config["chunk_size"])
-    _metrics_equal(result.metrics, small.metrics)  # bit for bit
+    # bit for bit, except max_momentum: it is zero up to rounding (~1e-14 kg m^2/s), and with
+    # FMA code generation LLVM contracts its sum differently in vector and scalar loops
+    # (2 vs 3 scenarios per device); FMA-free code is bit for bit there too (_TWO_DEVICES)
+    _metrics_equal(result.metrics, small.metrics, momentum_atol=1e-13)
     calls = []
     again = sw.run_sweep(scenarios, "smftc", t_final=T, dt=DT, chunk_size=4,
                          progress=lambda done, total, s: calls.append((done, total)))
@@ -159,9 +165,11 @@ _TWO_DEVICES = textwrap.dedent("""
     sc = sw.sample_scenarios(7, 6, dist)
     two = sw.run_sweep(sc, "smftc", t_final=2.0, dt=4e-3, chunk_size=4)
     one = sw.run_sweep(sc, "smftc", t_final=2.0, dt=4e-3, chunk_size=4, devices=devs[:1])
+    small = sw.run_sweep(sc, "smftc", t_final=2.0, dt=4e-3, chunk_size=1)  # 2 per device
     assert two.config["n_devices"] == 2 and one.config["n_devices"] == 1
     np.savez(sys.argv[1], **{"two_" + k: v for k, v in two.metrics._asdict().items()},
-             **{"one_" + k: v for k, v in one.metrics._asdict().items()})
+             **{"one_" + k: v for k, v in one.metrics._asdict().items()},
+             **{"small_" + k: v for k, v in small.metrics._asdict().items()})
 """)
 
 
@@ -180,6 +188,7 @@ def test_device_count_does_not_change_results(result, tmp_path):
     for name in sj.Metrics._fields:
         if fma_free:
             np.testing.assert_array_equal(r["two_" + name], r["one_" + name], err_msg=name)
+            np.testing.assert_array_equal(r["two_" + name], r["small_" + name], err_msg=name)
         else:
             np.testing.assert_allclose(r["two_" + name], r["one_" + name], rtol=1e-12,
                                        atol=1e-12, err_msg=name)
