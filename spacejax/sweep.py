@@ -913,7 +913,8 @@ def figure_worst(traj, scenario: dict, title: str):
 #: sliding mode amplifies last-bit differences, and whether XLA contracts a*b + c into an FMA
 #: depends on its fusion decisions, which change with batch shape and device count; without
 #: FMA, sweeps are bit-for-bit independent of chunk size, device count and of one-by-one
-#: simulate() calls (measured on this project's CPU; roughly 0-20 % slower).
+#: simulate() calls (measured on this project's CPU: 30-40 % slower since each rollout loop
+#: compiles into one function, see spacejax._xla; 0-20 % before).
 REPRODUCIBLE_XLA_FLAG = "--xla_cpu_max_isa=AVX"
 
 
@@ -951,7 +952,7 @@ def _cpu_count() -> int:
 
 def _request_cpu_devices(n: int) -> str:
     """Ask XLA for ``n`` host (CPU) devices, so that run_sweep's shard_map runs one shard per
-    core (measured 1.8x for the rollout at batch 1024 on 2 cores against one device);
+    core (measured 2.0x for the default CLI sweep on 2 cores against one device);
     returns a note for summary.json. Harmless on GPU hosts (the sweep uses the default
     backend's devices)."""
     return (_add_xla_flag(f"--xla_force_host_platform_device_count={n}",
@@ -1002,7 +1003,7 @@ def _parser():
                    help="host devices to shard each chunk over on CPU (default: the number "
                         "of cores this process may use; 1 turns sharding off)")
     p.add_argument("--allow-fma", action="store_true",
-                   help=f"do not add {REPRODUCIBLE_XLA_FLAG} to XLA_FLAGS (a little faster on "
+                   help=f"do not add {REPRODUCIBLE_XLA_FLAG} to XLA_FLAGS (1.4-1.6x faster on "
                         f"CPU, but results then change in the last bits, amplified by the "
                         f"sliding mode, with chunking and device count)")
     d = ScenarioDistribution()
