@@ -319,7 +319,7 @@ def _err_line(capsys):
     ["--lam-min", "0"], ["--onset-min", "5", "--onset-max", "1"], ["--w-itae", "-1"],
     ["--width0", "0.001", "--width1", "0.01"], ["--bogus"], ["--p-fail", "1,2"],
     ["--checkpoint", "7"], ["--train-set", "3"], ["--train-set", "-1"], ["--select", "-1"],
-    ["--select-every", "0"],
+    ["--select-every", "0"], ["--cpu-devices", "0"],
 ])
 def test_bad_options_exit_2_with_one_line(tmp_path, capsys, extra):
     rc = optimize.main(["--out", str(tmp_path / "o"), *CLI, *extra])
@@ -420,3 +420,42 @@ def test_outputs_and_gains_round_trip_through_simulate(cli_run):
 
     g2 = sweep_load(a / optimize.GAINS_FILE)
     assert all(float(getattr(g2, k)) == float(getattr(g, k)) for k in optimize.GAIN_FIELDS)
+
+
+# --------------------------------------------------------------------------- devices
+
+_TWO_DEVICES = """
+import sys, jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+assert len(jax.local_devices()) == 2
+sys.path.insert(0, "tests")
+from test_tuning import DIST, objective, theta0
+from spacejax.sweep import sample_scenarios
+obj = objective()
+ev4 = obj.evaluate(theta0(), sample_scenarios(3, 4, DIST), 0.05)   # sharded, 2 per device
+ev3 = obj.evaluate(theta0(), sample_scenarios(3, 3, DIST), 0.05)   # 3: runs unsharded
+np.savez(sys.argv[1], L4=ev4.L, g4=ev4.grad, L3=ev3.L, g3=ev3.grad)
+"""
+
+
+def test_training_batch_is_split_over_host_devices(tmp_path):
+    """With two host devices a batch is split between them (as the CLI asks by default);
+    losses and gradients equal the one-device ones to rounding."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env = {**os.environ, "XLA_FLAGS": flags.strip(), "JAX_PLATFORMS": "cpu"}
+    out = tmp_path / "two.npz"
+    p = subprocess.run([sys.executable, "-c", _TWO_DEVICES, str(out)], env=env, cwd=root,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    r = np.load(out)
+    obj = objective()
+    for n in (4, 3):
+        ev = obj.evaluate(theta0(), sample_scenarios(3, n, DIST), 0.05)
+        np.testing.assert_allclose(r[f"L{n}"], ev.L, rtol=1e-10, atol=0)
+        np.testing.assert_allclose(r[f"g{n}"], ev.grad, rtol=1e-8, atol=1e-12)

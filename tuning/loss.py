@@ -278,7 +278,26 @@ def batch_fn(spec: RolloutSpec, mode: str, *, chunk: int | None, tau_limit, nomi
             return jax.lax.map(g, scen)
         return jax.lax.map(g, scen, batch_size=chunk)
 
-    fn = jax.jit(run)
+    plain = jax.jit(run)
+    devices = jax.local_devices()
+    if len(devices) == 1:
+        fn = plain
+    else:
+        # several local devices (e.g. one host device per core, as the tuning CLI asks for):
+        # each takes an equal share of the batch, like spacejax.sweep.run_sweep; a batch the
+        # device count does not divide runs unsharded
+        from spacejax.sweep import _SHARD_MAP_CHECK, _shard_map
+        from jax.sharding import Mesh, PartitionSpec as P
+
+        mesh = Mesh(np.array(devices), ("batch",))
+        rep = P()
+        sharded = jax.jit(_shard_map(run, mesh=mesh, in_specs=(rep, P("batch"), rep, rep, rep, rep),
+                                     out_specs=P("batch"), **_SHARD_MAP_CHECK))
+
+        def fn(theta, scen, *rest):
+            n = jax.tree_util.tree_leaves(scen)[0].shape[0]
+            return (sharded if n % len(devices) == 0 else plain)(theta, scen, *rest)
+
     _BATCH_FNS[key] = fn
     return fn
 

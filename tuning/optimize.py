@@ -871,6 +871,10 @@ def _parser():
     p.add_argument("--worst-case", action="store_true",
                    help="also search the worst fault for paper and tuned gains")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--cpu-devices", type=int, default=None,
+                   help="XLA host devices to split each training batch and validation sweep "
+                        "over, e.g. the number of cores (default 1: about 2x slower on 2 "
+                        "cores, but see docs/tuning.md: the result moves with the rounding)")
     w = LossWeights()
     g = p.add_argument_group("loss weights")
     for flag, field in _WEIGHT_FLAGS:
@@ -1016,6 +1020,8 @@ def main(argv=None) -> int:
             if os.path.isdir(out) and os.listdir(out) and not a.force:
                 raise ValueError(f"--out {out}: directory exists and is not empty (use --force "
                                  f"to overwrite or --resume to continue)")
+        if a.cpu_devices is not None and a.cpu_devices < 1:
+            raise ValueError(f"--cpu-devices {a.cpu_devices} is invalid: must be >= 1")
         if a.cmaes:
             import importlib.util
 
@@ -1028,6 +1034,11 @@ def main(argv=None) -> int:
     except SystemExit as e:  # --help
         return int(e.code or 0)
 
+    from spacejax.sweep import _request_cpu_devices
+
+    # before JAX starts; each rollout loop is one single-threaded function, so several host
+    # devices are what uses several cores (opt-in: the tuned result moves with the rounding)
+    cpu_devices = _request_cpu_devices(a.cpu_devices) if (a.cpu_devices or 1) > 1 else "1 device"
     jax.config.update("jax_enable_x64", True)
     os.makedirs(out, exist_ok=True)
     if not a.resume:
@@ -1044,6 +1055,7 @@ def main(argv=None) -> int:
     else:
         tuner = Tuner(config, out, log=log)
         tuner.setup()
+    log(f"  {len(jax.local_devices())} device(s) ({cpu_devices})")
     log("  " + describe(tuner.constrained()) + "  (initial)")
     try:
         tuner.run(progress)
