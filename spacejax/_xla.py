@@ -5,8 +5,9 @@ kernel, with a dispatch cost of about a microsecond each. A rollout step is ~180
 kernels, so most of a step went to dispatch. XLA's ``SmallWhileLoopHoistingPass`` compiles a
 while loop whose buffers are smaller than ``xla_cpu_small_while_loop_byte_threshold``
 (1 kB by default) into one function instead. Raising the threshold puts the whole rollout
-scan in one function: measured 2x faster on the sweep and the gradients on this project's
-2-core CPU (see README, "Performance"), with bit-identical results.
+scan in one function: measured 1.4-3x faster on the sweep and 4x on the gradients on this
+project's 2-core CPU (see README, "Performance"); with FMA-free code the results are
+bit-identical to XLA's default (tests/test_xla.py).
 
 The setting is applied only if it can still take effect (JAX's backends not yet
 initialised), only if the user's XLA_FLAGS do not already set ``xla_backend_extra_options``,
@@ -28,7 +29,8 @@ OPT_OUT_ENV = "SPACEJAX_XLA_DEFAULTS"
 state = "not attempted"
 
 
-def _backends_started() -> bool | None:
+def backends_started() -> bool | None:
+    """Whether JAX has started its backends (XLA_FLAGS no longer count); None if unknown."""
     try:
         from jax._src import xla_bridge
 
@@ -56,7 +58,7 @@ def request_small_loop_kernels() -> str:
     and records in :data:`state` "applied" or the reason it was not."""
     global state
     flags = os.environ.get("XLA_FLAGS", "")
-    started = _backends_started()
+    started = backends_started()
     if os.environ.get(OPT_OUT_ENV, "") not in ("", "0"):
         if SMALL_LOOP_FLAG in flags.split() and started is False:  # inherited from a parent
             os.environ["XLA_FLAGS"] = " ".join(f for f in flags.split() if f != SMALL_LOOP_FLAG)

@@ -924,13 +924,10 @@ def _add_xla_flag(flag: str, key: str) -> str | None:
     flags = os.environ.get("XLA_FLAGS", "")
     if key in flags:
         return "user XLA_FLAGS"
-    try:
-        from jax._src import xla_bridge
-
-        if xla_bridge.backends_are_initialized():
-            return "JAX already initialised: not applied"
-    except Exception:  # pragma: no cover - private API moved
-        return "unknown JAX state: not applied"
+    started = _xla.backends_started()
+    if started is not False:
+        return ("JAX already initialised: not applied" if started
+                else "unknown JAX state: not applied")
     os.environ["XLA_FLAGS"] = (flags + " " + flag).strip()
     return None
 
