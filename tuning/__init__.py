@@ -1,14 +1,20 @@
-"""Gradient-based tuning of the SMFTC gains through the differentiable simulator.
+"""Gain tuning of the SMFTC through the simulator, on the constrained goal.
 
-* :mod:`tuning.params`: unconstrained parametrisation with eq. (32), k2i = alpha/beta + rho_i.
+* :mod:`tuning.params`: unconstrained theta with eq. (32), k2i = alpha/beta + rho_i, built in.
 * :mod:`tuning.delta`: delta_i (bound of xi of eq. (22)) estimated along rollouts.
-* :mod:`tuning.loss`: the batch loss (ITAE, lam_hat error, effort, chattering, torque limit)
-  with a smoothed or straight-through sign, forward- or reverse-mode gradients.
-* :mod:`tuning.optimize`: Adam tuner with checkpoints and the ``python -m tuning.optimize`` CLI.
-* :mod:`tuning.validate`: held-out validation with the true sign.
-* :mod:`tuning.cmaes_baseline`: CMA-ES on the same loss and rollout budget.
-* :mod:`tuning.worst_case`: projected gradient ascent over fault parameters.
-* :mod:`tuning.bench`: time and peak memory per gradient (``python -m tuning.bench``).
+* :mod:`tuning.engine`: population rollouts (P candidates x N scenarios in one call, each
+  scenario with its own controller initial state), true-sign values and tanh Jacobians.
+* :mod:`tuning.problem`: the judged goal as a constrained problem (goals, statistics,
+  feasibility-first order).
+* :mod:`tuning.search`: CMA-ES, random search, augmented-Lagrangian gradient descent and
+  the hybrid, on one rollout budget.
+* :mod:`tuning.config`, :mod:`tuning.tuner`, :mod:`tuning.report`, :mod:`tuning.cli`: the
+  run's settings, the run with checkpoints, validation and outputs, ``python -m
+  tuning.optimize``.
+* :mod:`tuning.gainsfile`: gains files; ``load_gains("default")`` is the shipped result.
+* :mod:`tuning.compare`: equal-budget comparison of the methods over seeds.
+* :mod:`tuning.loss`, :mod:`tuning.worst_case`, :mod:`tuning.bench`: the weighted-sum loss
+  with smoothed or straight-through sign, worst-case fault search, gradient cost.
 
 Names are imported lazily, so ``python -m tuning.optimize`` does not import itself twice.
 See docs/tuning.md.
@@ -17,19 +23,18 @@ See docs/tuning.md.
 import importlib
 
 _EXPORTS = {
-    "TuneConfig": "optimize", "Tuner": "optimize", "tune": "optimize",
-    "quick_config": "optimize", "load_gains": "optimize", "load_controller": "optimize",
-    "LossWeights": "loss", "LossScales": "loss", "Objective": "loss", "RolloutSpec": "loss",
-    "width_schedule": "loss",
+    "TuneConfig": "config", "quick_config": "config",
+    "Tuner": "tuner",
+    "Goals": "problem",
+    "load_gains": "gainsfile", "load_controller": "gainsfile",
     "constrain": "params", "to_gains": "params", "unconstrain": "params",
     "from_gains": "params",
     "estimate_delta": "delta",
-    "run_cmaes": "cmaes_baseline",
+    "compare_methods": "compare",
     "worst_fault": "worst_case",
-    "holdout_table": "validate",
 }
 
-__all__ = sorted(_EXPORTS) + ["compare_methods"]
+__all__ = sorted(_EXPORTS)
 
 
 def __getattr__(name):
@@ -37,11 +42,3 @@ def __getattr__(name):
     if mod is None:
         raise AttributeError(f"module 'tuning' has no attribute {name!r}")
     return getattr(importlib.import_module(f".{mod}", __name__), name)
-
-
-def compare_methods(profile: str = "quick", **kw):
-    """CMA-ES vs gradient descent on the same loss and rollout budget (see
-    :func:`tuning.cmaes_baseline.compare_methods`); returns a JSON-able dict."""
-    from .cmaes_baseline import compare_methods as _cm
-
-    return _cm(profile=profile, **kw)

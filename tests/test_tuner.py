@@ -1,0 +1,281 @@
+"""The constrained tuner: the methods on a toy problem with a known constrained optimum,
+the population engine against simulate, the CLI (bad options, unwritable --out, corrupt
+checkpoint, resume = uninterrupted) and the shipped gains."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+import spacejax as sj
+from tuning import search
+from tuning.config import TuneConfig, quick_config
+from tuning.engine import TERMS, Batch, RolloutSettings, population_grads, population_metrics
+from tuning.params import N_THETA, from_gains, to_gains
+from tuning.problem import Goals, rank_key, ratios, statistics, violation
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+I = {t: i for i, t in enumerate(TERMS)}
+
+
+# --------------------------------------------------------------------------- toy problem
+
+class ToyContext:
+    """A Context whose 'rollouts' are analytic: per scenario n,
+
+    itae_n = 1 + |theta - a|^2 + 0.1 n/N, chattering_n = 1 + theta[0], the other terms at
+    the reference. With the paper reference at theta = 0 and the chattering limit
+    1.5 x (1 - margin) = 1.35, the constrained optimum is theta = (0.35, a[1:]).
+    """
+
+    score = search.Context.score
+    rescore = search.Context.rescore
+
+    def __init__(self, a, n=8, population=8):
+        self.a = np.asarray(a, float)
+        self.goals = Goals()
+        self.minibatch, self.population, self.parts, self.spent = n, population, [None], 0.0
+        self.n = n
+        self.ref = [statistics(self._terms(np.zeros(N_THETA)), self.goals)]
+        self.ref_all = self.ref[0]
+        self.theta0 = np.zeros(N_THETA)
+
+    def _terms(self, th):
+        t = np.zeros((self.n, len(TERMS)))
+        t[:, I["itae"]] = 1 + np.sum((th - self.a) ** 2) + 0.1 * np.arange(self.n) / self.n
+        t[:, I["chattering"]] = 1 + th[0]
+        t[:, I["max_tau"]] = 1.0
+        t[:, I["lam_error"]] = 1.0
+        return t
+
+    def values(self, thetas, part, count=True):
+        thetas = np.atleast_2d(thetas)
+        self.spent += len(thetas) * self.n
+        return np.stack([self._terms(t) for t in thetas])
+
+    def grads(self, theta, part):
+        self.spent += search.GRAD_COST * self.n
+        jac = np.zeros((self.n, len(TERMS), N_THETA))
+        jac[:, I["itae"]] = 2 * (theta - self.a)
+        jac[:, I["chattering"], 0] = 1.0
+        return self._terms(theta), jac
+
+
+A = np.array([1.0, -0.5, 0.3, 0.0, 0.2, -0.2, 0.1, 0.4])
+OPT = np.r_[0.35, A[1:]]
+
+
+@pytest.mark.parametrize("name,budget", [("cmaes", 8 * 8 * 150), ("gradient", 8 * 25 * 400),
+                                         ("hybrid", 8 * 8 * 150 + 8 * 25 * 200)])
+def test_methods_find_the_constrained_optimum_of_a_toy_problem(name, budget):
+    ctx = ToyContext(A)
+    kw = {"gradient": dict(lr=0.02, mu=20.0), "hybrid": dict(lr=0.01, mu=20.0, split=0.5)}.get(name, {})
+    method = search.make_method(name, np.zeros(N_THETA), budget=budget, population=8, seed=1, **kw)
+    res = search.run(method, ctx, budget)
+    assert res.key[0] == 0, res.ratios  # feasible
+    # the active constraint holds to within the tolerance, the free coordinates at a
+    assert res.theta[0] == pytest.approx(0.35, abs=0.02)
+    assert np.max(np.abs(res.theta[1:] - A[1:])) < 0.05, res.theta
+    assert res.ratios["chattering"] <= 1.35 + 1e-9
+
+
+def test_random_search_is_feasible_but_a_floor():
+    ctx = ToyContext(A)
+    res = search.run(search.make_method("random", np.zeros(N_THETA), budget=8 * 8 * 20,
+                                        population=8, seed=0), ctx, 8 * 8 * 20)
+    assert res.key[0] == 0
+    assert np.linalg.norm(res.theta - OPT) > 0.05  # far from the optimum on this budget
+
+
+def test_feasibility_first_order():
+    g = Goals()
+    ok = {"itae": 0.5, "success": 1.0, "tau": 1.0, "chattering": 1.0, "lam": 1.0}
+    bad = dict(ok, itae=0.01, tau=1.2)  # better objective, violates tau (limit 1.08)
+    assert violation(ok, g) == 0 and violation(bad, g) > 0
+    assert rank_key(ok, g) < rank_key(bad, g)
+    worse_bad = dict(bad, tau=1.5)
+    assert rank_key(bad, g) < rank_key(worse_bad, g)
+    assert violation(dict(ok, success=0.99), g) > 0
+
+
+# --------------------------------------------------------------------------- engine
+
+T, DT = 2.0, 2e-3
+
+
+def _batch(n=4):
+    from spacejax.sweep import ScenarioDistribution, sample_scenarios
+
+    sc = sample_scenarios(5, n, ScenarioDistribution(onset_min=0.5, onset_max=1.5, ramp_max=0.5))
+    rng = np.random.default_rng(0)
+    return Batch(sc.numpy(), rng.uniform(0.5, 1.5, (n, 2)), rng.uniform(-0.2, 0.2, (n, 2)))
+
+
+def test_population_metrics_equal_simulate_with_each_scenarios_initial_state():
+    b = _batch()
+    delta = np.array([0.05, 0.08])
+    th = np.stack([from_gains(sj.paper_gains(), delta).theta, np.full(N_THETA, 0.1)])
+    settings = RolloutSettings(t_final=T, dt=DT, dtype="float64")
+    out = population_metrics(th, b, delta, settings, devices=1)
+    for p in range(2):
+        g = to_gains(th[p], delta)
+        for i in range(len(b)):
+            one = b.scen.get(i)
+            m = sj.simulate(one["robot"], sj.smftc(g, lam_hat0=b.lam_hat0[i], v0=b.v0[i]),
+                            one["fault"], one["reference"], x0=one["x0"], model=sj.paper_robot(), t_final=T, dt=DT,
+                            metrics_only=True, dtype="float64")
+            want = [np.sum(m.itae_post), np.sum(m.chattering), np.max(m.max_tau),
+                    np.mean(m.lam_error_last), np.max(m.rms_error_last), float(m.status != 0)]
+            # vmapped vs one-by-one code: rounding only (no divergence on 2 s)
+            np.testing.assert_allclose(out[p, i], want, rtol=1e-7, atol=1e-12)
+    # the initial state matters: the same scenarios with lam_hat0 = 1.5 differ
+    b2 = Batch(b.scen, np.full_like(b.lam_hat0, 1.5), b.v0)
+    assert not np.allclose(population_metrics(th, b2, delta, settings, devices=1), out)
+
+
+def test_tanh_jacobian_matches_central_differences_of_the_tanh_rollout():
+    b = _batch(2)
+    delta = np.array([0.05, 0.08])
+    th = from_gains(sj.paper_gains(), delta).theta
+    settings = RolloutSettings(t_final=T, dt=DT, dtype="float64", width=0.05)
+    _, jac = population_grads(th, b, delta, settings, devices=1)
+    h = 1e-5
+
+    def tanh_terms(t):
+        g = to_gains(t, delta)
+        rows = []
+        for i in range(len(b)):
+            one = b.scen.get(i)
+            m = sj.simulate(one["robot"], sj.smftc(g, lam_hat0=b.lam_hat0[i], v0=b.v0[i],
+                                                   sign="tanh", sign_width=0.05),
+                            one["fault"], one["reference"], x0=one["x0"], model=sj.paper_robot(), t_final=T, dt=DT,
+                            metrics_only=True, dtype="float64")
+            rows.append([np.sum(m.itae_post), np.sum(m.chattering), np.mean(m.lam_error_last)])
+        return np.array(rows)
+
+    for k in (0, 1, 5):  # k11, k12, eps
+        e = np.zeros(N_THETA)
+        e[k] = h
+        fd = (tanh_terms(th + e) - tanh_terms(th - e)) / (2 * h)
+        got = jac[0][:, [I["itae"], I["chattering"], I["lam_error"]], k]
+        np.testing.assert_allclose(got, fd, rtol=2e-4, atol=1e-8)
+
+
+# --------------------------------------------------------------------------- CLI
+
+CLI = [sys.executable, "-m", "tuning.optimize", "--quick", "--quiet", "--holdout", "8",
+       "--delta", "0.05,0.08"]
+
+
+def _cli(args, **kw):
+    return subprocess.run(CLI + args, capture_output=True, text=True, cwd=ROOT, **kw)
+
+
+@pytest.mark.parametrize("extra", [["--budget", "0"], ["--method", "adam"],
+                                   ["--lam-hat0", "1,x"], ["--max-tau", "-1"],
+                                   ["--minibatch", "7"], ["--cpu-devices", "999"],
+                                   ["--t-final", "nan"]])
+def test_bad_options_exit_2_with_one_line(tmp_path, extra):
+    r = _cli(["--out", str(tmp_path / "o")] + extra)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("python -m tuning.optimize: error:"), r.stderr
+    assert not (tmp_path / "o" / "config.json").exists()
+
+
+def test_unwritable_out_is_refused_before_any_work():
+    r = _cli(["--out", "/proc/spacejax-no-such-dir"])
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "/proc/spacejax-no-such-dir" in r.stderr
+
+
+def test_resume_needs_a_checkpoint_and_a_corrupt_one_gets_one_line(tmp_path):
+    out = tmp_path / "o"
+    r = _cli(["--out", str(out), "--resume"])
+    assert r.returncode == 2 and "holds no checkpoint" in r.stderr
+    out.mkdir()
+    (out / "config.json").write_text(json.dumps(quick_config(delta=[0.05, 0.08]).to_dict()))
+    (out / "state.pkl").write_bytes(b"\x80\x04truncated")
+    r = _cli(["--out", str(out), "--resume"])
+    assert r.returncode == 2, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "state.pkl" in r.stderr, r.stderr
+    (out / "config.json").write_text("{not json")
+    r = _cli(["--out", str(out), "--resume"])
+    assert r.returncode == 2 and "config.json" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_resumed_run_equals_an_uninterrupted_one(tmp_path):
+    from tuning.tuner import Tuner
+
+    cfg = quick_config(delta=[0.05, 0.08], holdout=0)
+    full = Tuner(cfg, None)
+    full.setup()
+    want = full.run()
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_first(*a):
+        raise Stop
+
+    out = str(tmp_path)
+    first = Tuner(cfg, out)
+    first.setup()
+    with pytest.raises(Stop):
+        first.run(progress=stop_after_first)
+    again = Tuner(cfg, out)
+    again.setup()
+    again.load()
+    assert 0 < again.ctx.spent < cfg.budget
+    got = again.run()
+    assert np.array_equal(got["theta"], want["theta"])
+    assert got["ratios"] == want["ratios"]
+
+
+@pytest.mark.slow
+def test_cli_quick_run_writes_gains_that_load_and_reproduce(tmp_path):
+    out = tmp_path / "o"
+    r = _cli(["--out", str(out)], timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    doc = json.loads((out / "tuned_gains.json").read_text())
+    assert {"gains", "constraint", "validation", "training", "config"} <= set(doc)
+    c = doc["constraint"]
+    for i, k in enumerate(("k21", "k22")):  # eq. (32) in the written file
+        assert doc["gains"][k] == pytest.approx(c["alpha_over_beta"] + c["rho"][i], rel=1e-12)
+        assert 0 < c["rho"][i] <= 2 * c["delta"][i]
+    for f in ("report.md", "config.json", "history.json", "state.pkl"):
+        assert (out / f).exists(), f
+    import tuning
+
+    g = tuning.load_gains(str(out / "tuned_gains.json"))
+    assert all(getattr(g, k) == doc["gains"][k] for k in doc["gains"])
+    # the same again without --force is refused; with --force only its outputs are replaced
+    (out / "mine.txt").write_text("keep")
+    r = _cli(["--out", str(out)])
+    assert r.returncode == 2 and "--force" in r.stderr
+
+
+# --------------------------------------------------------------------------- shipped gains
+
+def test_shipped_default_gains_load_and_carry_their_held_out_table():
+    import tuning
+    from tuning.gainsfile import load_document
+
+    g = tuning.load_gains("default")
+    assert isinstance(g, sj.SMFTCGains)
+    doc = load_document("default")
+    v = doc["validation"]
+    assert v["n"] >= 1000 and v["sign"] == "hard"
+    assert set(v["goal_met"]) == {"itae", "success", "tau", "chattering", "lam"}
+    c = doc["constraint"]
+    for i, k in enumerate(("k21", "k22")):
+        assert getattr(g, k) == pytest.approx(c["alpha_over_beta"] + c["rho"][i], rel=1e-12)
+    ctrl = tuning.load_controller("default")
+    assert ctrl.sign == "hard" and tuple(np.asarray(ctrl.lam_bounds)) == tuple(doc["controller"]["lam_bounds"])

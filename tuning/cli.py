@@ -1,0 +1,301 @@
+"""``python -m tuning.optimize``: tune the SMFTC gains on the constrained goal.
+
+A bad option prints one ``python -m tuning.optimize: error: ...`` line and exits 2 before
+anything is written; Ctrl-C exits 130 after the last checkpointed step (``--resume``
+continues it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+
+PROG = "python -m tuning.optimize"
+CONFIG_FILE = "config.json"
+HISTORY_FILE = "history.json"
+#: options that may differ from the checkpointed run when resuming
+_RESUME_FREE = {"holdout", "quiet", "cpu_devices"}
+
+_DIST_FLAGS = [("--p-joint1", "p_joint1"), ("--onset-min", "onset_min"),
+               ("--onset-max", "onset_max"), ("--lam-min", "lam_min"), ("--lam-max", "lam_max"),
+               ("--p-ramp", "p_ramp"), ("--ramp-min", "ramp_min"), ("--ramp-max", "ramp_max"),
+               ("--dq0", "dq0_max"), ("--dqd0", "dqd0_max"), ("--amp-min", "amp_min"),
+               ("--amp-max", "amp_max"), ("--omega-min", "omega_min"),
+               ("--omega-max", "omega_max")]
+_GOAL_FLAGS = [("--goal-itae", "itae"), ("--min-success", "success"), ("--max-tau", "tau"),
+               ("--max-chattering", "chattering"), ("--max-lam", "lam"), ("--margin", "margin")]
+_CONFIG_FLAGS = ("method", "budget", "population", "minibatch", "train_set", "sigma0", "lr",
+                 "mu", "split", "t_final", "dt", "dtype", "seed", "holdout", "holdout_seed",
+                 "delta_scenarios", "v0_max")
+
+
+class UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise UsageError(message)
+
+
+def parser():
+    from .config import TuneConfig
+    from .search import METHODS
+
+    d = TuneConfig()
+    p = _Parser(prog=PROG, description="Tune the SMFTC gains (k1i, k2i = alpha/beta + rho_i, "
+                "alpha, Gamma, eps) on the constrained goal; writes tuned_gains.json, "
+                "report.md and figures.")
+    a = p.add_argument
+    a("--out", required=True, metavar="DIR", help="output directory")
+    a("--force", action="store_true", help="overwrite the outputs of a run in a non-empty DIR")
+    a("--resume", action="store_true", help="continue the run checkpointed in DIR")
+    a("--quick", action="store_true", help="smoke run (6 s horizons, 32 scenarios)")
+    a("--method", choices=METHODS, default=None, help=f"search method (default {d.method})")
+    a("--budget", type=int, default=None, help=f"rollouts to spend (default {d.budget})")
+    a("--population", type=int, default=None, help=f"candidates per generation (default {d.population})")
+    a("--minibatch", type=int, default=None, help=f"scenarios per generation (default {d.minibatch})")
+    a("--train-set", type=int, default=None, help=f"training scenarios (default {d.train_set})")
+    a("--sigma0", type=float, default=None, help=f"CMA-ES initial step (default {d.sigma0:g})")
+    a("--lr", type=float, default=None, help=f"gradient methods: Adam rate (default {d.lr:g})")
+    a("--mu", type=float, default=None, help=f"gradient methods: penalty (default {d.mu:g})")
+    a("--split", type=float, default=None, help=f"hybrid: CMA-ES share of the budget (default {d.split:g})")
+    a("--t-final", type=float, default=None, help=f"horizon [s] (default {d.t_final:g})")
+    a("--dt", type=float, default=None, help=f"step [s] (default {d.dt:g})")
+    a("--dtype", choices=("float32", "float64"), default=None,
+      help=f"training rollouts (default {d.dtype}; validation is float64)")
+    a("--seed", type=int, default=None, help="training seed (default 0)")
+    a("--holdout", type=int, default=None, help=f"held-out scenarios (default {d.holdout}; 0: none)")
+    a("--holdout-seed", type=int, default=None, help="held-out seed (default seed + 10007)")
+    a("--delta", default=None, help="bounds 'd1,d2' of eq. (26) (default: estimated)")
+    a("--delta-scenarios", type=int, default=None,
+      help=f"rollouts for the delta estimate (default {d.delta_scenarios})")
+    a("--lam-hat0", default=None, metavar="LO,HI",
+      help=f"per-scenario lam_hat(0) range (default {','.join(f'{x:g}' for x in d.lam_hat0_range)})")
+    a("--v0", dest="v0_max", type=float, default=None,
+      help=f"per-scenario v(0) in [-V0, V0] (default {d.v0_max:g})")
+    a("--cpu-devices", type=int, default=None,
+      help="host devices to shard the rollouts over (default: the usable cores); the result "
+           "does not depend on it")
+    a("--quiet", action="store_true", help="no progress line")
+    g = p.add_argument_group("goals (ratios to the paper's gains on the same scenarios)")
+    gd = d.goals
+    for flag, field in _GOAL_FLAGS:
+        g.add_argument(flag, dest="g_" + field, type=float, default=None,
+                       help=f"{field} (default {gd[field]:g})")
+    g = p.add_argument_group("scenario distribution (spacejax.sweep.ScenarioDistribution)")
+    g.add_argument("--p-fail", default=None, help="P(0, 1, 2 joints fail), e.g. 0.1,0.4,0.5")
+    for flag, field in _DIST_FLAGS:
+        g.add_argument(flag, dest="d_" + field, type=float, default=None, help=field)
+    g.add_argument("--payload", type=float, default=None,
+                   help=f"relative +- uncertainty of m2 and J2 (default {d.dist['m_rel'][2]:g})")
+    return p
+
+
+def _numbers(text, flag, n):
+    try:
+        vals = [float(s) for s in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"{flag} {text!r} is invalid: must be {n} comma-separated numbers")
+    return vals
+
+
+def explicit(a) -> dict:
+    """The config fields given on the command line."""
+    kw = {k: getattr(a, k) for k in _CONFIG_FLAGS if getattr(a, k) is not None}
+    if a.delta is not None:
+        kw["delta"] = _numbers(a.delta, "--delta", 2)
+    if a.lam_hat0 is not None:
+        kw["lam_hat0_range"] = tuple(_numbers(a.lam_hat0, "--lam-hat0", 2))
+    goals = {f: getattr(a, "g_" + f) for _, f in _GOAL_FLAGS if getattr(a, "g_" + f) is not None}
+    if goals:
+        kw["goals"] = goals
+    dist = {f: getattr(a, "d_" + f) for _, f in _DIST_FLAGS if getattr(a, "d_" + f) is not None}
+    if a.p_fail is not None:
+        dist["p_fail"] = _numbers(a.p_fail, "--p-fail", 3)
+    if a.payload is not None:
+        dist["m_rel"] = dist["J_rel"] = [0.0, 0.0, a.payload]
+    if dist:
+        kw["dist"] = dist
+    return kw
+
+
+def build_config(a):
+    from .config import TuneConfig, quick_config
+
+    kw = explicit(a)
+    d = (quick_config() if a.quick else TuneConfig()).to_dict()
+    for k in ("goals", "dist"):
+        if k in kw:
+            d[k] = {**d[k], **kw.pop(k)}
+    if "seed" in kw and "holdout_seed" not in kw:
+        d["holdout_seed"] = None
+    d.update(kw)
+    return TuneConfig.from_dict(d)
+
+
+def resume_config(a):
+    from .config import TuneConfig
+    from .tuner import Tuner
+
+    path = os.path.join(a.out, CONFIG_FILE)
+    state = os.path.join(a.out, Tuner.STATE)
+    if not os.path.exists(path) or not os.path.exists(state):
+        raise ValueError(f"--resume: {a.out} holds no checkpoint ({CONFIG_FILE}, {Tuner.STATE})")
+    try:
+        with open(path) as fh:
+            saved = json.load(fh)
+        if not isinstance(saved, dict):
+            raise ValueError("not a JSON object")
+        base = TuneConfig.from_dict(saved)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"--resume: {path} is not a valid config ({' '.join(str(e).split())}): "
+                         f"start again with --force") from None
+    kw = explicit(a)
+    cur = base.to_dict()
+    for k, v in kw.items():
+        if k in _RESUME_FREE:
+            continue
+        old = cur.get(k)
+        same = ({**old, **v} == old) if isinstance(old, dict) else (
+            list(old) == list(v) if isinstance(old, (list, tuple)) else old == v)
+        if not same:
+            raise ValueError(f"--resume: --{k.replace('_', '-')} differs from the checkpointed "
+                             f"run ({old!r}); only --holdout may change")
+    if "holdout" in kw:
+        cur["holdout"] = kw["holdout"]
+    return TuneConfig.from_dict(cur)
+
+
+class Progress:
+    """One line per step on stderr: budget bar, best candidate so far, time and ETA."""
+
+    def __init__(self, stream=None):
+        self.stream = stream or sys.stderr
+
+    def __call__(self, spent, budget, best, elapsed):
+        frac = min(spent / budget, 1.0)
+        bar = "#" * int(round(20 * frac)) + "." * (20 - int(round(20 * frac)))
+        if best is None:
+            what = "no candidate yet"
+        elif best.key[0] == 0:
+            what = f"best feasible ITAE {best.ratios['itae']:.3f}x"
+        else:
+            what = f"none feasible yet (least violation {best.key[1]:.3g})"
+        eta = elapsed * (1 - frac) / frac if frac > 0 else float("nan")
+        self.stream.write(f"[{bar}] {spent:.0f}/{budget} rollouts  {what}  {elapsed:.0f} s"
+                          f"  ETA {eta:.0f} s\n")
+        self.stream.flush()
+
+
+def _outputs():
+    from .report import FIGURES, GAINS_FILE, REPORT_FILE
+    from .tuner import Tuner
+
+    return (CONFIG_FILE, HISTORY_FILE, Tuner.STATE, GAINS_FILE, REPORT_FILE, *FIGURES.values())
+
+
+def check_out(out: str, *, force: bool, resume: bool):
+    """Refuse an --out that cannot be used, before any work."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out {out}: exists and is not a directory")
+    if not resume and os.path.isdir(out) and os.listdir(out) and not force:
+        raise ValueError(f"--out {out}: directory exists and is not empty (use --force to "
+                         f"overwrite this command's outputs or --resume to continue)")
+    try:
+        os.makedirs(out, exist_ok=True)
+        probe = os.path.join(out, f".write-test-{os.getpid()}")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+    except OSError as e:
+        raise ValueError(f"--out {out}: cannot write there ({e.strerror})") from None
+
+
+def main(argv=None) -> int:
+    """CLI entry point; returns the exit status (2 for bad options, 130 on Ctrl-C)."""
+    try:
+        a = parser().parse_args(argv)
+        if a.resume and a.force:
+            raise ValueError("--resume and --force exclude each other")
+        config = resume_config(a) if a.resume else build_config(a)
+        if a.cpu_devices is not None and a.cpu_devices < 1:
+            raise ValueError(f"--cpu-devices {a.cpu_devices} is invalid: must be >= 1")
+        from spacejax.sweep import _cpu_count
+
+        cores = _cpu_count()
+        if a.cpu_devices is not None and a.cpu_devices > cores:
+            raise ValueError(f"--cpu-devices {a.cpu_devices} is invalid: this process may use "
+                             f"{cores} cores (more host devices than cores only adds overhead)")
+        check_out(a.out, force=a.force, resume=a.resume)
+    except (UsageError, ValueError) as e:
+        print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    except SystemExit as e:  # --help
+        return int(e.code or 0)
+    n_dev = a.cpu_devices or cores
+    from spacejax.sweep import _request_cpu_devices, _request_reproducible_cpu
+
+    # before JAX starts: FMA-free code (the result is then independent of the device count
+    # and of the batch layout) and one host device per core
+    notes = {"reproducible": _request_reproducible_cpu(),
+             "cpu_devices": _request_cpu_devices(n_dev) if n_dev > 1 else "1 device"}
+    return _run(a, config, notes)
+
+
+def _run(a, config, notes) -> int:
+    import jax
+
+    from .report import GAINS_FILE, REPORT_FILE, postprocess
+    from .tuner import CheckpointError, Tuner, write_json
+
+    jax.config.update("jax_enable_x64", True)
+    out = a.out
+    if not a.resume:
+        for f in _outputs():
+            if os.path.exists(os.path.join(out, f)):
+                os.remove(os.path.join(out, f))
+    log = (lambda m: None) if a.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    t0 = time.perf_counter()
+    tuner = Tuner(config, out, log=log)
+    tuner.setup()
+    if a.resume:
+        try:
+            tuner.load()
+        except CheckpointError as e:
+            print(f"{PROG}: error: {e}", file=sys.stderr)
+            return 2
+        log(f"resuming at {tuner.ctx.spent:.0f}/{config.budget} rollouts")
+    else:
+        write_json(os.path.join(out, CONFIG_FILE), config.to_dict())
+    log(f"  {len(jax.local_devices())} device(s); XLA: {notes}")
+    try:
+        tuner.run(None if a.quiet else Progress())
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted at {tuner.ctx.spent:.0f}/{config.budget} rollouts; the "
+              f"checkpoint in {out} continues with --resume", file=sys.stderr)
+        return 130
+    write_json(os.path.join(out, HISTORY_FILE), tuner.history())
+    doc = postprocess(tuner, out, log=log, extra={"xla": notes})
+    g = doc["gains"]
+    print("tuned gains: " + ", ".join(f"{k} {g[k]:.4g}" for k in g))
+    v = doc.get("validation")
+    if v:
+        from .report import markdown_goals, markdown_rows
+        from .problem import Goals
+
+        print(markdown_rows(v["rows"]))
+        print(markdown_goals(v, Goals(**config.goals)))
+    print(f"wrote {out}/{GAINS_FILE}, {REPORT_FILE}, " + ", ".join(doc["figures"].values())
+          + f" in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+__all__ = ["main", "parser", "build_config", "resume_config", "check_out", "Progress", "PROG"]

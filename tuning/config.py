@@ -1,0 +1,172 @@
+"""The settings of a tuning run (:class:`TuneConfig`) and the named seed offsets.
+
+Every scenario set of a run is drawn from its own seed, derived from ``seed``:
+
+* training: ``seed``; held-out validation: ``seed + HOLDOUT_SEED_OFFSET``;
+* the delta estimate: ``seed + DELTA_SEED_OFFSET``;
+* the per-scenario controller initial states: the scenario seed + ``INIT_SEED_OFFSET``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .problem import Goals
+from .search import METHODS
+
+HOLDOUT_SEED_OFFSET = 10007
+DELTA_SEED_OFFSET = 20011
+INIT_SEED_OFFSET = 30011
+
+#: the training (and held-out) distribution: broader than spacejax.sweep's default, since
+#: tuned gains are judged on scenarios the tuner never saw: earlier onsets, more and longer
+#: ramps, +-30 % payload, initial joint-rate errors (see docs/tuning.md)
+TRAIN_DIST = {"onset_min": 2.0, "onset_max": 22.0, "p_ramp": 0.5, "ramp_max": 8.0,
+              "dqd0_max": 0.05, "m_rel": [0.0, 0.0, 0.3], "J_rel": [0.0, 0.0, 0.3]}
+#: dispersion of the controller's initial state: lam_hat(0) ~ U[lo, hi] per joint (the paper
+#: uses 1.5 in case 5.1 and (0.5, 0.8) in case 5.2), v(0) ~ U[-v0_max, v0_max]
+LAM_HAT0_RANGE = (0.5, 1.5)
+V0_MAX = 0.2
+
+
+def _int(name, v, lo):
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+        raise ValueError(f"{name} = {v!r} is invalid: must be an integer >= {lo}")
+
+
+def _pos(name, v):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} = {v!r} is invalid: must be a finite number > 0")
+
+
+@dataclasses.dataclass
+class TuneConfig:
+    """Everything that defines a tuning run (JSON-able; saved as config.json).
+
+    Attributes:
+      method: search method (``tuning.search.METHODS``). budget: rollouts to spend (one
+        rollout: one scenario simulated once; a gradient rollout counts
+        ``tuning.search.GRAD_COST``). population: candidates per CMA-ES generation /
+        random-search batch. minibatch: scenarios per generation or gradient step.
+        train_set: training scenarios (a multiple of minibatch), cycled in minibatches.
+      sigma0: CMA-ES initial step in theta units (log-gains). lr, mu: GradientAL's Adam
+        rate and penalty. split: share of the budget the hybrid gives to CMA-ES.
+      t_final, dt: horizon and step [s]. dtype: training rollout dtype (validation is
+        always float64).
+      seed, holdout_seed, holdout: training seed, held-out seed and size (0: no validation).
+      goals: :class:`tuning.problem.Goals` fields (limits and training margin).
+      dist: ScenarioDistribution fields of the training and held-out scenarios.
+      lam_hat0_range, v0_max: per-scenario controller initial state.
+      delta: (2,) bounds of eq. (26), or None to estimate from ``delta_scenarios`` rollouts.
+      lam_bounds: the lam_hat projection of the tuned controller.
+    """
+
+    method: str = "cmaes"
+    budget: int = 28160
+    population: int = 10
+    minibatch: int = 128
+    train_set: int = 256
+    sigma0: float = 0.3
+    lr: float = 0.03
+    mu: float = 10.0
+    split: float = 0.6
+    t_final: float = 30.0
+    dt: float = 1e-3
+    dtype: str = "float32"
+    seed: int = 0
+    holdout_seed: int | None = None
+    holdout: int = 1000
+    goals: dict = dataclasses.field(default_factory=lambda: Goals().to_dict())
+    dist: dict = dataclasses.field(default_factory=lambda: dict(TRAIN_DIST))
+    lam_hat0_range: tuple = LAM_HAT0_RANGE
+    v0_max: float = V0_MAX
+    delta: list | None = None
+    delta_scenarios: int = 4
+    lam_bounds: tuple = (0.1, 2.0)
+
+    def __post_init__(self):
+        if self.holdout_seed is None:
+            self.holdout_seed = int(self.seed) + HOLDOUT_SEED_OFFSET
+        self.validate()
+
+    def validate(self):
+        from spacejax.rollout import n_steps_for
+
+        if self.method not in METHODS:
+            raise ValueError(f"method = {self.method!r} is invalid: must be one of "
+                             f"{', '.join(METHODS)}")
+        _int("budget", self.budget, 1)
+        _int("population", self.population, 2)
+        _int("minibatch", self.minibatch, 4)
+        _int("train_set", self.train_set, 4)
+        _int("holdout", self.holdout, 0)
+        _int("delta_scenarios", self.delta_scenarios, 1)
+        for name in ("seed", "holdout_seed"):
+            _int(name, getattr(self, name), 0)
+        if self.train_set % self.minibatch:
+            raise ValueError(f"train_set = {self.train_set} is invalid: must be a multiple of "
+                             f"minibatch ({self.minibatch})")
+        for name in ("sigma0", "lr", "mu", "t_final", "dt"):
+            _pos(name, getattr(self, name))
+        if not (isinstance(self.split, (int, float)) and 0 < self.split < 1):
+            raise ValueError(f"split = {self.split!r} is invalid: must be in (0, 1)")
+        n_steps_for(self.t_final, self.dt)
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype = {self.dtype!r} is invalid: must be float32 or float64")
+        Goals(**self.goals)
+        self.distribution()
+        lo, hi = (tuple(self.lam_hat0_range) + (None, None))[:2]
+        if not (len(tuple(self.lam_hat0_range)) == 2 and all(isinstance(x, (int, float)) for x in (lo, hi))
+                and math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+            raise ValueError(f"lam_hat0_range = {self.lam_hat0_range!r} is invalid: must be "
+                             f"(lo, hi) with 0 < lo <= hi")
+        if isinstance(self.v0_max, bool) or not isinstance(self.v0_max, (int, float)) or \
+                not (math.isfinite(self.v0_max) and self.v0_max >= 0):
+            raise ValueError(f"v0_max = {self.v0_max!r} is invalid: must be a finite number >= 0")
+        if self.delta is not None:
+            from .params import check_delta
+
+            self.delta = [float(x) for x in check_delta(self.delta)]
+
+    def goals_(self) -> Goals:
+        return Goals(**self.goals)
+
+    def distribution(self):
+        from spacejax.sweep import ScenarioDistribution
+
+        return ScenarioDistribution(**self.dist)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["lam_hat0_range"] = [float(x) for x in self.lam_hat0_range]
+        d["lam_bounds"] = [float(x) for x in self.lam_bounds]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TuneConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
+        d = dict(d)
+        for k in ("lam_hat0_range", "lam_bounds"):
+            if d.get(k) is not None:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+
+def quick_config(**over) -> TuneConfig:
+    """The ``--quick`` smoke settings: 6 s at 2 ms, faults between 1 and 4 s, 32 training
+    and 32 held-out scenarios, 3 generations of 4."""
+    kw = dict(budget=3 * 4 * 16, population=4, minibatch=16, train_set=32, t_final=6.0,
+              dt=2e-3, holdout=32, delta_scenarios=2,
+              dist=dict(TRAIN_DIST, onset_min=1.0, onset_max=4.0, ramp_max=2.0))
+    kw.update(over)
+    return TuneConfig(**kw)
+
+
+__all__ = ["TuneConfig", "quick_config", "TRAIN_DIST", "LAM_HAT0_RANGE", "V0_MAX",
+           "HOLDOUT_SEED_OFFSET", "DELTA_SEED_OFFSET", "INIT_SEED_OFFSET"]

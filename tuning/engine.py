@@ -1,0 +1,167 @@
+"""Population rollouts: the metrics of P gain candidates on the same N scenarios in one call.
+
+The tuner scores a whole population (CMA-ES generation, random-search batch, or one
+gradient iterate) at once: the P x N (candidate, scenario) pairs are flattened into one
+batch axis, sharded over the local devices (``shard_map``, like ``spacejax.run_sweep``) and
+vmapped over :func:`spacejax.simulate` with ``metrics_only=True``. Every scenario carries
+its own controller initial state (lam_hat0, v0), so training covers what the user does not
+know about the estimator's start. The gains are arguments, not constants: one compilation
+serves every candidate of a run (the shape P x N is fixed per run).
+
+:func:`population_metrics` uses the true sign (what is judged); :func:`population_grads`
+returns the per-scenario metric values under the *true* sign together with their
+derivatives under the tanh sign (``jax.jacfwd`` over theta), the gradient estimator of
+:mod:`tuning.search` (see docs/tuning.md for the finite-difference check behind it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec as P
+
+import spacejax as sj
+
+from .params import N_THETA, to_gains
+
+#: per-scenario metric terms returned by the engine (joints summed unless noted)
+TERMS = ("itae", "chattering", "max_tau", "lam_error", "rms_last", "diverged")
+
+
+class Batch(NamedTuple):
+    """N training scenarios with their controller initial states (numpy leaves).
+
+    scen: ``spacejax.sweep.Scenarios``; lam_hat0, v0: (N, 2).
+    """
+
+    scen: object
+    lam_hat0: np.ndarray
+    v0: np.ndarray
+
+    def __len__(self):
+        return int(np.shape(self.lam_hat0)[0])
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutSettings:
+    """Static settings of the training rollouts (hashable: part of the compile key)."""
+
+    t_final: float = 30.0
+    dt: float = 1e-3
+    dtype: str = "float32"
+    lam_bounds: tuple = (0.1, 2.0)
+    width: float = 0.02  # tanh width of the gradient rollouts [rad/s]
+
+
+def _terms(m) -> jax.Array:
+    """(6,) per-scenario terms of a Metrics (see TERMS)."""
+    return jnp.stack([jnp.sum(m.itae_post), jnp.sum(m.chattering), jnp.max(m.max_tau),
+                      jnp.mean(m.lam_error_last), jnp.max(m.rms_error_last),
+                      (m.status != 0).astype(m.max_tau.dtype)])
+
+
+def _one(settings: RolloutSettings, sign: str, nominal):
+    def run(theta, delta, robot, fault, reference, x0, lam_hat0, v0):
+        ctrl = sj.smftc(to_gains(theta, delta), lam_hat0=lam_hat0, v0=v0, sign=sign,
+                        sign_width=settings.width, lam_bounds=settings.lam_bounds)
+        m = sj.simulate(robot, ctrl, fault, reference, t_final=settings.t_final,
+                        dt=settings.dt, x0=x0, model=nominal, metrics_only=True,
+                        dtype=settings.dtype)
+        return _terms(m)
+
+    return run
+
+
+def _shard_map():
+    try:
+        return jax.shard_map, {"check_vma": False}
+    except AttributeError:  # pragma: no cover - older JAX
+        from jax.experimental.shard_map import shard_map
+
+        return shard_map, {"check_rep": False}
+
+
+_CACHE: dict = {}
+
+
+def _compiled(settings: RolloutSettings, kind: str, n_total: int, n_dev: int):
+    key = (settings, kind, n_total, n_dev)
+    if key in _CACHE:
+        return _CACHE[key]
+    nominal = jax.tree_util.tree_map(lambda a: jnp.asarray(a, settings.dtype), sj.paper_robot())
+    if kind == "value":
+        one = _one(settings, "hard", nominal)
+    else:  # "grad:<sign>": true-sign values, Jacobians of the rollout with that sign
+        hard, smooth = _one(settings, "hard", nominal), _one(settings, kind[5:], nominal)
+
+        def one(theta, delta, *sc):
+            val = hard(theta, delta, *sc)
+            jac = jax.jacfwd(lambda th: smooth(th, delta, *sc))(theta)
+            return val, jac
+    f = jax.vmap(one, in_axes=(0, None, 0, 0, 0, 0, 0, 0))
+    devices = jax.local_devices()[:n_dev]
+    if n_dev > 1:
+        smap, check = _shard_map()
+        mesh = Mesh(np.array(devices), ("b",))
+        b = P("b")
+        f = smap(f, mesh=mesh, in_specs=(b, P(), b, b, b, b, b, b), out_specs=b, **check)
+    fn = jax.jit(f)
+    _CACHE[key] = fn
+    return fn
+
+
+def _flat_args(thetas, batch: Batch, dtype):
+    """(P*N) flattened candidate and scenario arrays: candidate-major."""
+    p, n = thetas.shape[0], len(batch)
+    cast = lambda a: np.asarray(a).astype(dtype) if np.issubdtype(np.asarray(a).dtype, np.floating) else np.asarray(a)
+    s = batch.scen
+    sc = (s.robot, s.fault, s.reference, sj.PlantState(*s.x0), batch.lam_hat0, batch.v0)
+    sc = jax.tree_util.tree_map(lambda a: cast(np.tile(a, (p,) + (1,) * (np.ndim(a) - 1))), sc)
+    th = cast(np.repeat(np.asarray(thetas, float), n, axis=0))
+    return th, sc
+
+
+def _devices_for(n_total: int, cpu_devices: int | None) -> int:
+    n_dev = len(jax.local_devices()) if cpu_devices is None else int(cpu_devices)
+    n_dev = max(1, min(n_dev, len(jax.local_devices())))
+    # every device gets the same number of pairs, at least 2 (XLA compiles a batch of one
+    # differently, which changes the last bits)
+    while n_dev > 1 and (n_total % n_dev or n_total // n_dev < 2):
+        n_dev -= 1
+    return n_dev
+
+
+def population_metrics(thetas, batch: Batch, delta, settings: RolloutSettings, *,
+                       devices: int | None = None) -> np.ndarray:
+    """True-sign terms (P, N, 6) of candidates ``thetas`` (P, 8) on ``batch``."""
+    thetas = np.atleast_2d(np.asarray(thetas, float))
+    if thetas.shape[1] != N_THETA:
+        raise ValueError(f"thetas has shape {thetas.shape}: must be (P, {N_THETA})")
+    dt = np.dtype(settings.dtype)
+    th, sc = _flat_args(thetas, batch, dt)
+    n_dev = _devices_for(th.shape[0], devices)
+    fn = _compiled(settings, "value", th.shape[0], n_dev)
+    out = np.asarray(fn(th, np.asarray(delta, dt), *sc), float)
+    return out.reshape(thetas.shape[0], len(batch), len(TERMS))
+
+
+def population_grads(thetas, batch: Batch, delta, settings: RolloutSettings, *,
+                     devices: int | None = None, sign: str = "tanh") -> tuple[np.ndarray, np.ndarray]:
+    """True-sign terms (P, N, 6) and the Jacobians (P, N, 6, 8) of the terms of the rollout
+    with ``sign`` ("tanh" by default; "ste" for the straight-through sign)."""
+    thetas = np.atleast_2d(np.asarray(thetas, float))
+    dt = np.dtype(settings.dtype)
+    th, sc = _flat_args(thetas, batch, dt)
+    n_dev = _devices_for(th.shape[0], devices)
+    fn = _compiled(settings, f"grad:{sign}", th.shape[0], n_dev)
+    val, jac = fn(th, np.asarray(delta, dt), *sc)
+    p, n = thetas.shape[0], len(batch)
+    return (np.asarray(val, float).reshape(p, n, len(TERMS)),
+            np.asarray(jac, float).reshape(p, n, len(TERMS), N_THETA))
+
+
+__all__ = ["TERMS", "Batch", "RolloutSettings", "population_metrics", "population_grads"]

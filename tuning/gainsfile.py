@@ -1,0 +1,59 @@
+"""Gains files: ``tuned_gains.json`` written by the tuner, and the shipped ones.
+
+``load_gains("default")`` is the result of the documented default run, shipped in the
+package (``tuning/shipped/default.json``, with its held-out table inside); any other argument
+is a path.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import spacejax as sj
+
+SHIPPED = ("default",)
+_DIR = os.path.join(os.path.dirname(__file__), "shipped")
+
+
+def gains_path(name_or_path) -> str:
+    """The file behind a shipped name ("default") or the path itself."""
+    if isinstance(name_or_path, str) and name_or_path in SHIPPED:
+        return os.path.join(_DIR, f"{name_or_path}.json")
+    return os.fspath(name_or_path)
+
+
+def load_document(name_or_path) -> dict:
+    path = gains_path(name_or_path)
+    try:
+        with open(path) as fh:
+            data = json.load(fh)
+    except OSError as e:
+        raise ValueError(f"gains file {path!s}: cannot read ({e.strerror})") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"gains file {path!s}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"gains file {path!s}: must hold a JSON object")
+    return data
+
+
+def load_gains(name_or_path) -> sj.SMFTCGains:
+    """SMFTCGains of a shipped name ("default") or of a gains file (fields under "gains" or
+    at the top level)."""
+    from spacejax.sweep import load_gains as _load
+
+    return _load(gains_path(name_or_path))
+
+
+def load_controller(name_or_path, *, sign="hard", **kw) -> sj.SMFTC:
+    """The SMFTC of a gains file with the lam_hat projection it was tuned with and the true
+    sign by default; ``kw`` (v0, lam_hat0, ...) are passed to :func:`spacejax.smftc`."""
+    gains = load_gains(name_or_path)
+    c = load_document(name_or_path).get("controller", {})
+    lb = c.get("lam_bounds", (0.1, 2.0)) if isinstance(c, dict) else (0.1, 2.0)
+    opts = {"lam_bounds": None if lb is None else tuple(lb)}
+    opts.update(kw)
+    return sj.smftc(gains, sign=sign, **opts)
+
+
+__all__ = ["load_gains", "load_controller", "load_document", "gains_path", "SHIPPED"]

@@ -1,0 +1,287 @@
+"""After the search: held-out validation with the true sign, the gains file, report.md and
+the figures.
+
+The held-out scenarios come from the training distribution with their own seed
+(``holdout_seed``), each with its own controller initial state; tuned and paper SMFTC are
+run in float64 with the true sign on exactly the same scenarios, CTC too (it has no
+estimator, so the initial state does not apply). The five goals are checked on the judged
+statistics (p99 of max|tau|, not the training surrogate).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import time
+
+import numpy as np
+
+import spacejax as sj
+
+from .engine import RolloutSettings, population_metrics
+from .params import THETA_NAMES, constrain
+from .problem import Goals, goal_met, statistics
+
+GAINS_FILE = "tuned_gains.json"
+REPORT_FILE = "report.md"
+FIGURES = {"search": "search_curve.png", "case52": "case52_before_after.png",
+           "holdout": "holdout_itae_hist.png"}
+GAIN_FIELDS = ("k11", "k12", "k21", "k22", "alpha", "Gamma", "eps")
+GOAL_TEXT = {"itae": ("mean post-fault ITAE", "<="), "success": ("success rate", ">="),
+             "tau": ("p99 max|tau|", "<="), "chattering": ("chattering", "<="),
+             "lam": ("lam_hat error", "<=")}
+
+
+def holdout_ratios(stats: dict, ref: dict) -> dict:
+    """The judged ratios (p99 against p99) of held-out statistics against the paper's."""
+    r = lambda a, b: a / b if b > 0 and math.isfinite(b) else math.inf
+    return {"itae": r(stats["itae"], ref["itae"]), "success": stats["success"],
+            "tau": r(stats["tau_p99"], ref["tau_p99"]),
+            "chattering": r(stats["chattering"], ref["chattering"]),
+            "lam": r(stats["lam"], ref["lam"])}
+
+
+def validate(theta, delta, config, *, batch=None, devices=None, with_ctc=True, log=None):
+    """Held-out rows (tuned, paper, CTC), ratios and goal check of ``theta``."""
+    from .tuner import sample_batch
+    from .params import from_gains
+
+    log = log or (lambda m: None)
+    c = config
+    t0 = time.perf_counter()
+    batch = sample_batch(c, c.holdout_seed, c.holdout) if batch is None else batch
+    log(f"validating on {len(batch)} held-out scenarios (seed {c.holdout_seed}, true sign, "
+        f"float64) ...")
+    settings = RolloutSettings(t_final=float(c.t_final), dt=float(c.dt), dtype="float64",
+                               lam_bounds=tuple(float(x) for x in c.lam_bounds))
+    paper = from_gains(sj.paper_gains(), delta).theta
+    terms = population_metrics(np.stack([np.asarray(theta, float), paper]), batch, delta,
+                               settings, devices=devices)
+    goals = Goals(**c.goals)
+    rows = {"tuned": statistics(terms[0], goals), "paper": statistics(terms[1], goals)}
+    values = {"tuned": terms[0][:, 0], "paper": terms[1][:, 0]}
+    if with_ctc:
+        from spacejax.sweep import run_sweep
+
+        res = run_sweep(batch.scen, sj.ctc(), t_final=c.t_final, dt=c.dt, dtype="float64")
+        m = res.metrics
+        div = np.asarray(res.diverged, bool)
+        itae = np.asarray(m.itae_post, float).sum(axis=1)
+        tau = np.nanmax(np.asarray(m.max_tau, float), axis=1)
+        rows["CTC"] = {"itae": float(itae[~div].mean()) if (~div).any() else math.inf,
+                       "success": float(np.mean(res.success)),
+                       "tau_p99": float(np.percentile(tau, 99)), "tau_tail": None,
+                       "chattering": float(np.mean(np.asarray(m.chattering).sum(axis=1))),
+                       "lam": None, "n_diverged": int(div.sum())}
+        values["CTC"] = np.where(div, np.inf, itae)
+    rat = holdout_ratios(rows["tuned"], rows["paper"])
+    met = goal_met(rat, goals)
+    return {"n": len(batch), "seed": c.holdout_seed, "sign": "hard", "dtype": "float64",
+            "rows": rows, "ratios": rat, "goal_met": met, "all_met": all(met.values()),
+            "time_s": time.perf_counter() - t0}, values
+
+
+def case52(gains_by_name: dict, config, *, decimate=20):
+    """Case 5.2 (faults of eq. (38), lam_hat0 = (0.5, 0.8)), true sign, float64."""
+    T = 30.0
+    out = {}
+    for name, g in gains_by_name.items():
+        ctrl = sj.smftc(g, lam_hat0=(0.5, 0.8), lam_bounds=tuple(config.lam_bounds))
+        out[name] = sj.simulate(sj.paper_robot(), ctrl, sj.paper_fault(), t_final=T, dt=1e-3,
+                                decimate=decimate, dtype="float64")
+    out["CTC"] = sj.simulate(sj.paper_robot(), sj.ctc(), sj.paper_fault(), t_final=T, dt=1e-3,
+                             decimate=decimate, dtype="float64")
+    return out
+
+
+def _traj_row(tr) -> dict:
+    m = tr.metrics
+    f = lambda a: [float(x) for x in np.asarray(a)]
+    return {"status": int(m.status), "itae_post": f(m.itae_post), "max_tau": f(m.max_tau),
+            "chattering": f(m.chattering), "lam_error_last": f(m.lam_error_last)}
+
+
+def search_curve(history) -> dict:
+    """Best feasible training objective (ITAE ratio) against rollouts spent."""
+    xs, ys, best = [], [], math.inf
+    for r in history:
+        if r["feasible"] and r["score"] < best:
+            best = r["score"]
+        xs.append(r["spent"])
+        ys.append(best)
+    return {"spent": xs, "best_feasible_itae": ys}
+
+
+def figures(out, history, trajs, values) -> dict:
+    from spacejax import plots
+
+    made = {}
+    curve = search_curve(history)
+    ys = [y if math.isfinite(y) else np.nan for y in curve["best_feasible_itae"]]
+    if any(np.isfinite(ys)):
+        fig = plots.plot_loss_curve({"best feasible (training set)": ys}, best=False,
+                                    xlabel="scored candidate", ylabel="ITAE ratio to paper",
+                                    title="search progress")
+        plots.save_figure(fig, os.path.join(out, FIGURES["search"]))
+        made["search"] = FIGURES["search"]
+    if trajs:
+        fig = plots.plot_tracking(trajs, sj.paper_fault(), error_scale="symlog",
+                                  title="case 5.2 (faults of eq. (38)), true sign: before / after tuning")
+        plots.save_figure(fig, os.path.join(out, FIGURES["case52"]))
+        made["case52"] = FIGURES["case52"]
+    if values:
+        fig = plots.plot_histograms(values, log_x=True,
+                                    xlabel="post-fault ITAE, sum over joints [rad s²]",
+                                    title="held-out scenarios, true sign")
+        plots.save_figure(fig, os.path.join(out, FIGURES["holdout"]))
+        made["holdout"] = FIGURES["holdout"]
+    return made
+
+
+def _versions() -> dict:
+    import jax
+
+    return {"spacejax": sj.__version__, "jax": jax.__version__, "numpy": np.__version__,
+            "python": platform.python_version(), "machine": platform.machine()}
+
+
+def gains_document(tuner, *, validation=None, extra=None) -> dict:
+    c = tuner.config
+    res = tuner.result
+    con = constrain(res["theta"], tuner.delta)
+    f = lambda x: float(np.asarray(x))
+    doc = {
+        "gains": {k: f(getattr(con, k)) for k in GAIN_FIELDS},
+        "constraint": {"equation": "k2i = alpha / beta + rho_i, 0 < rho_i <= 2 delta_i (eq. 32)",
+                       "alpha": f(con.alpha), "beta": f(con.beta),
+                       "alpha_over_beta": f(con.alpha) / f(con.beta),
+                       "rho": [float(x) for x in np.asarray(con.rho)],
+                       "delta": [float(x) for x in tuner.delta],
+                       "k2": [f(con.k21), f(con.k22)]},
+        "theta": {n: float(v) for n, v in zip(THETA_NAMES, res["theta"])},
+        "controller": {"lam_bounds": [float(x) for x in c.lam_bounds], "sign": "hard",
+                       "tuned_for": {"lam_hat0_range": list(c.lam_hat0_range),
+                                     "v0_max": c.v0_max}},
+        "training": {"ratios": res["ratios"], "feasible": res["feasible"],
+                     "finalists": res["finalists"], "spent_rollouts": tuner.ctx.spent,
+                     "n_candidates": len(tuner.candidates)},
+        "delta_estimate": tuner.delta_info,
+        "seeds": {"train": c.seed, "holdout": c.holdout_seed},
+        "versions": _versions(),
+        "config": c.to_dict(),
+    }
+    if validation is not None:
+        doc["validation"] = validation
+    if extra:
+        doc.update(extra)
+    return doc
+
+
+def _fmt(v):
+    if v is None:
+        return "n/a"
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    return f"{v:.4g}"
+
+
+def markdown_rows(rows: dict) -> str:
+    cols = (("itae", "mean post-fault ITAE [rad s²]"), ("success", "success"),
+            ("tau_p99", "p99 max \\|τ\\| [N m]"), ("chattering", "chattering [N m/s]"),
+            ("lam", "mean \\|λ̂ − λ\\|, last 5 s"), ("n_diverged", "diverged"))
+    s = "| controller | " + " | ".join(l for _, l in cols) + " |\n" + "|---" * (len(cols) + 1) + "|\n"
+    for name, r in rows.items():
+        cells = [f"{100 * r[k]:.2f} %" if k == "success" else _fmt(r.get(k)) for k, _ in cols]
+        s += f"| {name} | " + " | ".join(cells) + " |\n"
+    return s
+
+
+def markdown_goals(validation: dict, goals: Goals) -> str:
+    s = "| goal (tuned / paper) | target | measured | met |\n|---|---|---|---|\n"
+    for k, (text, op) in GOAL_TEXT.items():
+        target = getattr(goals, k)
+        v = validation["ratios"][k]
+        shown = f"{100 * v:.2f} %" if k == "success" else _fmt(v)
+        tgt = f"{100 * target:g} %" if k == "success" else f"{target:g}"
+        s += f"| {text} | {op} {tgt} | {shown} | {'yes' if validation['goal_met'][k] else '**no**'} |\n"
+    return s
+
+
+def render_report(tuner, doc, figs) -> str:
+    c = tuner.config
+    res = tuner.result
+    goals = Goals(**c.goals)
+    con = constrain(res["theta"], tuner.delta)
+    s = ["# SMFTC gain tuning report", "",
+         f"Method `{c.method}`, budget {c.budget} rollouts ({tuner.ctx.spent:.0f} spent), "
+         f"training set of {c.train_set} scenarios in minibatches of {c.minibatch}, "
+         f"{c.t_final:g} s at dt = {c.dt:g} s ({c.dtype}, true sign), seeds train {c.seed}, "
+         f"held-out {c.holdout_seed}. Controller initial state per scenario: lam_hat(0) ~ "
+         f"U{list(c.lam_hat0_range)}, v(0) ~ U[-{c.v0_max:g}, {c.v0_max:g}].", "",
+         "## Gains (eq. (32) holds by construction)", "",
+         "| | " + " | ".join(GAIN_FIELDS) + " | beta | rho1 | rho2 |",
+         "|---" * (len(GAIN_FIELDS) + 4) + "|"]
+    paper = sj.paper_gains()
+    s.append("| paper | " + " | ".join(f"{float(getattr(paper, k)):.4g}" for k in GAIN_FIELDS)
+             + " | | | |")
+    rho = np.asarray(con.rho, float)
+    s.append("| tuned | " + " | ".join(f"{float(np.asarray(getattr(con, k))):.4g}" for k in GAIN_FIELDS)
+             + f" | {float(np.asarray(con.beta)):.4g} | {rho[0]:.4g} | {rho[1]:.4g} |")
+    s += ["", f"delta = ({tuner.delta[0]:.4g}, {tuner.delta[1]:.4g}) "
+          f"({tuner.delta_info.get('method', '')}).", "",
+          "## Training set (the constrained problem, limits tightened by the margin "
+          f"{goals.margin:g})", "",
+          "| ITAE ratio | success | tau (tail mean / paper p99) | chattering | lam error | feasible |",
+          "|---|---|---|---|---|---|",
+          "| " + " | ".join(_fmt(res["ratios"][k]) for k in ("itae", "success", "tau", "chattering", "lam"))
+          + f" | {'yes' if res['feasible'] else 'no'} |", ""]
+    v = doc.get("validation")
+    if v is not None:
+        s += [f"## Held-out validation ({v['n']} scenarios, seed {v['seed']}, true sign, float64)", "",
+              markdown_rows(v["rows"]), "", markdown_goals(v, goals), ""]
+        if not v["all_met"]:
+            s += ["**This run does not meet every goal** (rows marked no).", ""]
+    s += ["## Case 5.2 (true sign)", "",
+          "| controller | post-fault ITAE | max abs tau | chattering | lam error |",
+          "|---|---|---|---|---|"]
+    for k, r in doc.get("case52", {}).items():
+        j = lambda a: " / ".join(f"{x:.3g}" for x in a)
+        s.append(f"| {k} | {j(r['itae_post'])} | {j(r['max_tau'])} | {j(r['chattering'])} | "
+                 f"{j(r['lam_error_last']) if k != 'CTC' else 'n/a'} |")
+    tm = doc.get("timing", {})
+    s += ["", "Time: " + ", ".join(f"{k} {val:.1f} s" for k, val in tm.items()
+                                   if isinstance(val, (int, float))) + ".", ""]
+    if figs:
+        s += ["## Figures", ""] + [f"![{k}]({p})" for k, p in figs.items()] + [""]
+    return "\n".join(s)
+
+
+def postprocess(tuner, out: str, *, log=None, devices=None, extra=None) -> dict:
+    """Validation, figures, tuned_gains.json and report.md in ``out``."""
+    from .tuner import write_json
+
+    c = tuner.config
+    validation, values = (None, None)
+    t0 = time.perf_counter()
+    if c.holdout > 0:
+        validation, values = validate(tuner.result["theta"], tuner.delta, c, devices=devices,
+                                      log=log)
+    t_val = time.perf_counter() - t0
+    tuned = sj.SMFTCGains(**{k: float(np.asarray(getattr(constrain(tuner.result["theta"], tuner.delta), k)))
+                             for k in GAIN_FIELDS})
+    trajs = case52({"paper gains": sj.paper_gains(), "tuned gains": tuned}, c)
+    figs = figures(out, tuner.history(), trajs, values)
+    doc = gains_document(tuner, validation=validation,
+                         extra={"case52": {k: _traj_row(t) for k, t in trajs.items()},
+                                "figures": figs,
+                                "timing": {**tuner.timing, "validation_s": t_val},
+                                **(extra or {})})
+    write_json(os.path.join(out, GAINS_FILE), doc)
+    with open(os.path.join(out, REPORT_FILE), "w") as fh:
+        fh.write(render_report(tuner, doc, figs))
+    return doc
+
+
+__all__ = ["validate", "holdout_ratios", "case52", "gains_document", "postprocess",
+           "render_report", "search_curve", "GAINS_FILE", "REPORT_FILE"]

@@ -1,0 +1,385 @@
+"""Search methods over theta on the constrained problem of :mod:`tuning.problem`.
+
+All methods share one :class:`Context`: the training set (split into equal minibatches,
+cycled by generation), the paper's reference statistics on each minibatch, the rollout
+settings and the budget. The budget is counted in *rollouts* (one scenario simulated once
+with the true sign); a tanh-Jacobian rollout (8 forward-mode tangents plus the true-sign
+value) costs :data:`GRAD_COST` rollouts, the ratio of their measured wall times (see
+docs/tuning.md), so that "equal budget" means about equal compute and every run stays
+deterministic (a wall-clock budget would make the result depend on the machine's load).
+
+Methods (each ``step(ctx)`` spends some budget and returns the candidates it scored):
+
+* :class:`CMAES`: CMA-ES (the ``cmaes`` package) on the feasibility-first ranking; it
+  only uses ranks, so the true-sign statistics serve directly.
+* :class:`RandomSearch`: Gaussian samples around the start (the floor).
+* :class:`GradientAL`: an augmented Lagrangian whose multipliers follow the true-sign
+  constraint values, minimised by Adam; values are true-sign, slopes come from the tanh
+  rollout (the estimator that matches finite differences of the true-sign metrics, while
+  the straight-through sign does not: docs/tuning.md).
+* :class:`Hybrid`: CMA-ES for a share of the budget, then GradientAL from its best point.
+
+:func:`run` drives a method to the budget and then picks the result: the best candidates
+(by their minibatch rank) are re-scored on the whole training set and the best of those by
+the feasibility-first order is returned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+
+from .engine import TERMS, Batch, RolloutSettings, population_grads, population_metrics
+from .params import N_THETA
+from .problem import Goals, SUCCESS_TOL, rank_key, ratios, statistics, tail_mean
+
+#: cost of one tanh-Jacobian rollout in true-sign rollouts (measured: docs/tuning.md)
+GRAD_COST = 6.0
+METHODS = ("cmaes", "hybrid", "gradient", "random")
+_I = {t: i for i, t in enumerate(TERMS)}
+
+
+def _take(batch: Batch, idx) -> Batch:
+    import jax
+
+    return Batch(jax.tree_util.tree_map(lambda a: np.asarray(a)[idx], batch.scen),
+                 np.asarray(batch.lam_hat0)[idx], np.asarray(batch.v0)[idx])
+
+
+class Context:
+    """Training data, reference statistics, settings and the budget of one search.
+
+    Args:
+      train: the training :class:`~tuning.engine.Batch` (N scenarios).
+      delta: (2,) bounds of eq. (26). theta0: (8,) start (the paper's gains).
+      settings: :class:`~tuning.engine.RolloutSettings`. goals: :class:`~tuning.problem.Goals`.
+      minibatch: scenarios per generation / iteration (divides N).
+      population: candidates per value call (every value call has this shape, so one
+        compilation serves the run). devices: host devices to shard over (None: all).
+    """
+
+    def __init__(self, train: Batch, delta, theta0, settings: RolloutSettings, goals: Goals,
+                 *, minibatch: int, population: int, devices=None, log=None):
+        n = len(train)
+        if minibatch < 1 or n % minibatch:
+            raise ValueError(f"minibatch = {minibatch!r} is invalid: must divide the training "
+                             f"set size ({n})")
+        self.train, self.delta, self.settings, self.goals = train, np.asarray(delta, float), settings, goals
+        self.theta0 = np.asarray(theta0, float)
+        self.minibatch, self.population, self.devices = minibatch, population, devices
+        self.parts = [_take(train, np.arange(i, i + minibatch)) for i in range(0, n, minibatch)]
+        self.spent = 0.0
+        self.log = log or (lambda msg: None)
+        ref_terms = [self.values(self.theta0[None], k, count=False)[0]
+                     for k in range(len(self.parts))]
+        self.ref = [statistics(t, goals) for t in ref_terms]  # the paper's gains, per part
+        self.ref_all = statistics(np.concatenate(ref_terms), goals)
+
+    def values(self, thetas, part: int, *, count=True) -> np.ndarray:
+        """True-sign terms (P, minibatch, 6) of up to ``population`` thetas on one part."""
+        thetas = np.atleast_2d(np.asarray(thetas, float))
+        p = thetas.shape[0]
+        if p > self.population:
+            raise ValueError(f"{p} candidates: at most population = {self.population}")
+        pad = np.concatenate([thetas, np.repeat(thetas[:1], self.population - p, axis=0)])
+        out = population_metrics(pad, self.parts[part], self.delta, self.settings,
+                                 devices=self.devices)[:p]
+        if count:
+            self.spent += p * self.minibatch
+        return out
+
+    def grads(self, theta, part: int):
+        """True-sign terms (minibatch, 6) and tanh Jacobians (minibatch, 6, 8) at theta."""
+        val, jac = population_grads(np.asarray(theta, float)[None], self.parts[part],
+                                    self.delta, self.settings, devices=self.devices)
+        self.spent += GRAD_COST * self.minibatch
+        return val[0], jac[0]
+
+    def score(self, terms, part: int) -> tuple[dict, tuple]:
+        rat = ratios(statistics(terms, self.goals), self.ref[part])
+        return rat, rank_key(rat, self.goals)
+
+    def rescore(self, thetas) -> list[tuple[dict, tuple]]:
+        """Ratios and keys of thetas on the whole training set (all parts)."""
+        thetas = np.atleast_2d(thetas)
+        per = [self.values(thetas, k) for k in range(len(self.parts))]
+        out = []
+        for i in range(thetas.shape[0]):
+            terms = np.concatenate([per[k][i] for k in range(len(self.parts))])
+            rat = ratios(statistics(terms, self.goals), self.ref_all)
+            out.append((rat, rank_key(rat, self.goals)))
+        return out
+
+
+@dataclasses.dataclass
+class Candidate:
+    theta: np.ndarray
+    ratios: dict
+    key: tuple
+    spent: float
+    method: str
+    part: int
+
+
+class CMAES:
+    """CMA-ES on the feasibility-first ranks (``sigma0`` in theta units: log-gains, logits)."""
+
+    name = "cmaes"
+
+    def __init__(self, theta0, *, sigma0=0.3, population=10, seed=0):
+        from cmaes import CMA
+
+        self.opt = CMA(mean=np.asarray(theta0, float).copy(), sigma=sigma0,
+                       population_size=population, seed=seed)
+        self.gen = 0
+
+    def center(self):
+        return np.asarray(self.opt.mean, float)
+
+    # cmaes drops its random state when pickled (and draws a fresh one when loaded): keep
+    # it, so that a resumed run asks for the same candidates as an uninterrupted one
+    def __getstate__(self):
+        return {**self.__dict__, "_rng_state": self.opt._rng.get_state()}
+
+    def __setstate__(self, state):
+        rng = state.pop("_rng_state")
+        self.__dict__.update(state)
+        self.opt._rng.set_state(rng)
+
+    def step(self, ctx: Context) -> list[Candidate]:
+        part = self.gen % len(ctx.parts)
+        xs = np.stack([self.opt.ask() for _ in range(self.opt.population_size)])
+        terms = ctx.values(xs, part)
+        scored = [ctx.score(t, part) for t in terms]
+        order = sorted(range(len(xs)), key=lambda i: scored[i][1])
+        rank = np.empty(len(xs))
+        rank[order] = np.arange(len(xs))
+        self.opt.tell([(xs[i], float(rank[i])) for i in range(len(xs))])
+        self.gen += 1
+        return [Candidate(xs[i], scored[i][0], scored[i][1], ctx.spent, self.name, part)
+                for i in range(len(xs))]
+
+
+class RandomSearch:
+    """theta0 + sigma N(0, I) samples, ``population`` at a time."""
+
+    name = "random"
+
+    def __init__(self, theta0, *, sigma=0.6, population=10, seed=0):
+        self.theta0 = np.asarray(theta0, float)
+        self.sigma, self.population = sigma, population
+        self.rng = np.random.default_rng(seed)
+        self.gen = 0
+
+    def center(self):
+        return self.theta0
+
+    def step(self, ctx: Context) -> list[Candidate]:
+        part = self.gen % len(ctx.parts)
+        xs = self.theta0 + self.sigma * self.rng.standard_normal((self.population, N_THETA))
+        terms = ctx.values(xs, part)
+        self.gen += 1
+        out = []
+        for x, t in zip(xs, terms):
+            rat, key = ctx.score(t, part)
+            out.append(Candidate(x, rat, key, ctx.spent, self.name, part))
+        return out
+
+
+def batch_gradients(val, jac, ref: dict, goals: Goals) -> dict:
+    """Objective and constraint values (true sign) with their gradients (tanh slopes).
+
+    Returns {name: (value g, gradient (8,))} for the log-ITAE objective and the constraints
+    written as g <= 0 (relative to the training limits); diverged scenarios and non-finite
+    Jacobian rows are left out.
+    """
+    lim = goals.limits()
+    ok = (val[:, _I["diverged"]] == 0) & np.all(np.isfinite(jac.reshape(len(val), -1)), axis=1)
+    ok &= np.all(np.isfinite(val), axis=1)
+    if ok.sum() < 2:
+        return {}
+    v, J = val[ok], jac[ok]
+    out = {}
+    itae = v[:, _I["itae"]].mean()
+    out["itae"] = (math.log(max(itae, 1e-300) / ref["itae"]),
+                   J[:, _I["itae"]].mean(axis=0) / max(itae, 1e-300))
+    tau = v[:, _I["max_tau"]]
+    k = min(len(tau), max(3, int(math.ceil(goals.tau_tail * len(tau)))))
+    top = np.argsort(tau)[-k:]
+    out["tau"] = (tail_mean(tau, goals.tau_tail) / ref["tau_p99"] / lim["tau"] - 1.0,
+                  J[top, _I["max_tau"]].mean(axis=0) / ref["tau_p99"] / lim["tau"])
+    out["chattering"] = (v[:, _I["chattering"]].mean() / ref["chattering"] / lim["chattering"] - 1.0,
+                         J[:, _I["chattering"]].mean(axis=0) / ref["chattering"] / lim["chattering"])
+    out["lam"] = (v[:, _I["lam_error"]].mean() / ref["lam"] / lim["lam"] - 1.0,
+                  J[:, _I["lam_error"]].mean(axis=0) / ref["lam"] / lim["lam"])
+    # success: hinge on the last-window RMS error above half the tolerance (smooth push on
+    # the scenarios that are about to count as failures)
+    r = v[:, _I["rms_last"]] / SUCCESS_TOL
+    act = r > 0.5
+    out["success"] = (float(np.mean(np.maximum(r - 0.5, 0.0))),
+                      (J[act, _I["rms_last"]].sum(axis=0) / SUCCESS_TOL / len(r)) if act.any()
+                      else np.zeros(N_THETA))
+    return out
+
+
+class GradientAL:
+    """Augmented Lagrangian ``log f + sum_i psi(g_i; lam_i, mu)``, minimised by Adam.
+
+    ``psi(g; l, mu) = (max(0, l + mu g)^2 - l^2) / (2 mu)``; after every step the
+    multipliers follow the true-sign constraint values, ``l <- max(0, l + mu g)``.
+    """
+
+    name = "gradient"
+    CONSTRAINTS = ("tau", "chattering", "lam", "success")
+
+    def __init__(self, theta0, *, lr=0.05, mu=10.0, clip=1.0, seed=0):
+        import optax
+
+        self.theta = np.asarray(theta0, float).copy()
+        self.tx = optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
+        self.opt_state = self.tx.init(self.theta)
+        self.mu = float(mu)
+        self.lam = {c: 0.0 for c in self.CONSTRAINTS}
+        self.it = 0
+        self.skipped = 0
+
+    def center(self):
+        return self.theta
+
+    def step(self, ctx: Context) -> list[Candidate]:
+        import optax
+
+        part = self.it % len(ctx.parts)
+        val, jac = ctx.grads(self.theta, part)
+        rat, key = ctx.score(val, part)
+        cand = Candidate(self.theta.copy(), rat, key, ctx.spent, self.name, part)
+        parts = batch_gradients(val, jac, ctx.ref[part], ctx.goals)
+        self.it += 1
+        if not parts:
+            self.skipped += 1
+            return [cand]
+        g = parts["itae"][1].copy()
+        for c in self.CONSTRAINTS:
+            gc, dgc = parts[c]
+            force = max(0.0, self.lam[c] + self.mu * gc)
+            g += force * dgc
+            self.lam[c] = force
+        if not np.all(np.isfinite(g)):
+            self.skipped += 1
+            return [cand]
+        upd, self.opt_state = self.tx.update(g, self.opt_state, self.theta)
+        self.theta = np.asarray(optax.apply_updates(self.theta, upd), float)
+        return [cand]
+
+
+class Hybrid:
+    """CMA-ES for ``split`` of the budget, then :class:`GradientAL` from its best point."""
+
+    name = "hybrid"
+
+    def __init__(self, theta0, *, budget, split=0.6, sigma0=0.3, population=10, seed=0,
+                 lr=0.03, mu=10.0):
+        self.cma = CMAES(theta0, sigma0=sigma0, population=population, seed=seed)
+        self.switch = split * budget
+        self.grad = None
+        self.best = None
+        self.kw = dict(lr=lr, mu=mu, seed=seed)
+
+    def center(self):
+        return self.grad.center() if self.grad is not None else self.cma.center()
+
+    def step(self, ctx: Context) -> list[Candidate]:
+        if self.grad is None and ctx.spent < self.switch:
+            out = self.cma.step(ctx)
+            for c in out:
+                if self.best is None or c.key < self.best.key:
+                    self.best = c
+            return out
+        if self.grad is None:
+            start = self.best.theta if self.best is not None else self.cma.center()
+            self.grad = GradientAL(start, **self.kw)
+        out = self.grad.step(ctx)
+        for c in out:
+            c.method = "hybrid-gradient"
+        return out
+
+
+def make_method(name: str, theta0, *, budget: float, population: int, seed: int, **kw):
+    """A search method by name (see :data:`METHODS`)."""
+    if name == "cmaes":
+        return CMAES(theta0, population=population, seed=seed, **kw)
+    if name == "random":
+        return RandomSearch(theta0, population=population, seed=seed, **kw)
+    if name == "gradient":
+        return GradientAL(theta0, seed=seed, **kw)
+    if name == "hybrid":
+        return Hybrid(theta0, budget=budget, population=population, seed=seed, **kw)
+    raise ValueError(f"method = {name!r} is invalid: must be one of {', '.join(METHODS)}")
+
+
+@dataclasses.dataclass
+class SearchResult:
+    theta: np.ndarray
+    ratios: dict  # on the whole training set
+    key: tuple
+    history: list  # one dict per scored candidate
+    spent: float
+    wall_s: float
+    finalists: list
+
+
+def _record(c: Candidate) -> dict:
+    return {"spent": c.spent, "method": c.method, "part": c.part, "feasible": c.key[0] == 0,
+            "score": c.key[1], "ratios": c.ratios, "theta": [float(x) for x in c.theta]}
+
+
+def select(ctx: Context, candidates: list, centre, n_final: int) -> tuple:
+    """Re-score the best ``n_final - 1`` distinct candidates and ``centre`` on the whole
+    training set; (theta, ratios, key, finalists) of the best by the feasibility-first order."""
+    ranked = sorted(candidates, key=lambda c: c.key)
+    picks, seen = [], set()
+    for c in ranked:
+        k = tuple(np.round(c.theta, 12))
+        if k not in seen:
+            seen.add(k)
+            picks.append(c.theta)
+        if len(picks) >= n_final - 1:
+            break
+    picks.append(np.asarray(centre, float))
+    thetas = np.stack(picks)
+    final = []
+    for lo in range(0, len(thetas), ctx.population):
+        final += ctx.rescore(thetas[lo:lo + ctx.population])
+    best = min(range(len(thetas)), key=lambda i: final[i][1])
+    finalists = [{"theta": [float(x) for x in thetas[i]], "ratios": final[i][0],
+                  "feasible": final[i][1][0] == 0, "score": final[i][1][1]}
+                 for i in range(len(thetas))]
+    return thetas[best], final[best][0], final[best][1], finalists
+
+
+def run(method, ctx: Context, budget: float, *, n_final: int | None = None,
+        progress=None) -> SearchResult:
+    """Step ``method`` until ``budget`` rollouts are spent, then :func:`select`."""
+    t0 = time.perf_counter()
+    cands: list[Candidate] = []
+    best = None
+    while ctx.spent < budget:
+        out = method.step(ctx)
+        cands += out
+        for c in out:
+            if best is None or c.key < best.key:
+                best = c
+        if progress:
+            progress(ctx.spent, budget, best, time.perf_counter() - t0)
+    n_final = ctx.population if n_final is None else n_final
+    theta, rat, key, finalists = select(ctx, cands, method.center(), n_final)
+    return SearchResult(theta=theta, ratios=rat, key=key, history=[_record(c) for c in cands],
+                        spent=ctx.spent, wall_s=time.perf_counter() - t0, finalists=finalists)
+
+
+__all__ = ["GRAD_COST", "METHODS", "Context", "Candidate", "CMAES", "RandomSearch",
+           "GradientAL", "Hybrid", "make_method", "batch_gradients", "select", "run",
+           "SearchResult"]

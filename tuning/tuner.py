@@ -1,0 +1,188 @@
+"""The tuning run: setup (delta, training set, reference), the search loop with checkpoints,
+and resume.
+
+A run is deterministic given its config: the training scenarios come from fixed seeds,
+every value call has one shape, the budget is counted in rollouts (not seconds) and the
+CLI asks XLA for FMA-free code, so the result does not depend on the number of host
+devices, and an interrupted and resumed run ends exactly where an uninterrupted one does.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pickle
+import time
+
+import numpy as np
+
+import spacejax as sj
+
+from . import search
+from .config import DELTA_SEED_OFFSET, INIT_SEED_OFFSET, TuneConfig
+from .engine import Batch, RolloutSettings
+from .params import check_delta, from_gains
+
+
+def sample_batch(config: TuneConfig, seed: int, n: int) -> Batch:
+    """n scenarios of the config's distribution with their controller initial states."""
+    from spacejax.sweep import sample_scenarios
+
+    scen = sample_scenarios(seed, n, config.distribution()).numpy()
+    rng = np.random.default_rng(seed + INIT_SEED_OFFSET)
+    lo, hi = config.lam_hat0_range
+    lam_hat0 = rng.uniform(lo, hi, (n, 2))
+    v0 = rng.uniform(-config.v0_max, config.v0_max, (n, 2))
+    return Batch(scen, lam_hat0, v0)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be read back (the message names it)."""
+
+
+def _atomic_write(path, data: bytes):
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+
+
+class Tuner:
+    """One tuning run. ``out``: checkpoint directory (None: nothing is written)."""
+
+    STATE = "state.pkl"
+
+    def __init__(self, config: TuneConfig, out: str | None = None, *, log=None,
+                 devices: int | None = None):
+        self.config, self.out = config, out
+        self.log = log or (lambda msg: None)
+        self.devices = devices
+        self.ctx = None
+        self.method = None
+        self.candidates: list = []
+        self.delta_info: dict = {}
+        self.timing = {"setup_s": 0.0, "search_s": 0.0}
+        self.result = None
+
+    # -- setup --------------------------------------------------------------------------
+    def settings(self) -> RolloutSettings:
+        c = self.config
+        return RolloutSettings(t_final=float(c.t_final), dt=float(c.dt), dtype=c.dtype,
+                               lam_bounds=tuple(float(x) for x in c.lam_bounds))
+
+    def _delta(self):
+        c = self.config
+        if c.delta is not None:
+            self.delta_info = {"delta": list(c.delta), "method": "given"}
+            return check_delta(c.delta)
+        from .delta import estimate_delta
+        from spacejax.sweep import sample_scenarios
+
+        self.log(f"estimating delta from {c.delta_scenarios} rollouts ...")
+        sc = sample_scenarios(c.seed + DELTA_SEED_OFFSET, c.delta_scenarios, c.distribution())
+        est = estimate_delta(sc, sj.smftc(sj.paper_gains()), t_final=c.t_final, dt=c.dt,
+                             dtype="float64")
+        self.delta_info = est.to_dict()
+        return est.delta
+
+    def setup(self):
+        c = self.config
+        t0 = time.perf_counter()
+        delta = self._delta()
+        init = from_gains(sj.paper_gains(), delta)
+        self.init_note = init.note
+        train = sample_batch(c, c.seed, c.train_set)
+        self.log(f"training set: {c.train_set} scenarios in minibatches of {c.minibatch}; "
+                 f"reference (paper gains) ...")
+        self.ctx = search.Context(train, delta, init.theta, self.settings(), c.goals_(),
+                                  minibatch=c.minibatch, population=c.population,
+                                  devices=self.devices, log=self.log)
+        self.method = self._make_method(init.theta)
+        self.timing["setup_s"] = time.perf_counter() - t0
+
+    def _make_method(self, theta0):
+        c = self.config
+        kw = {"cmaes": dict(sigma0=c.sigma0), "random": {}, "gradient": dict(lr=c.lr, mu=c.mu),
+              "hybrid": dict(split=c.split, sigma0=c.sigma0, lr=c.lr, mu=c.mu)}[c.method]
+        return search.make_method(c.method, theta0, budget=c.budget, population=c.population,
+                                  seed=c.seed, **kw)
+
+    @property
+    def delta(self) -> np.ndarray:
+        return self.ctx.delta
+
+    # -- checkpoints ----------------------------------------------------------------------
+    def save(self):
+        if self.out is None:
+            return
+        blob = pickle.dumps({"method": self.method, "spent": self.ctx.spent,
+                             "candidates": self.candidates, "delta_info": self.delta_info,
+                             "timing": self.timing})
+        _atomic_write(os.path.join(self.out, self.STATE), blob)
+
+    def load(self):
+        """Restore the search state of ``out`` (after :meth:`setup`)."""
+        path = os.path.join(self.out, self.STATE)
+        try:
+            with open(path, "rb") as fh:
+                st = pickle.load(fh)
+            method, spent, cands = st["method"], float(st["spent"]), list(st["candidates"])
+        except FileNotFoundError:
+            raise CheckpointError(f"checkpoint {path} is missing: start without --resume") from None
+        except Exception as e:  # truncated or foreign file
+            raise CheckpointError(f"checkpoint {path} is unreadable ({type(e).__name__}): "
+                                  f"delete the directory or start again with --force") from None
+        self.method, self.ctx.spent, self.candidates = method, spent, cands
+        self.delta_info = st.get("delta_info", self.delta_info)
+        self.timing.update(st.get("timing", {}))
+
+    # -- the loop -------------------------------------------------------------------------
+    def run(self, progress=None):
+        """Step the method until the budget is spent (checkpoint after every step), then
+        select the result on the whole training set."""
+        c = self.config
+        t0 = time.perf_counter()
+        best = min(self.candidates, key=lambda x: x.key) if self.candidates else None
+        while self.ctx.spent < c.budget:
+            out = self.method.step(self.ctx)
+            self.candidates += out
+            for cand in out:
+                if best is None or cand.key < best.key:
+                    best = cand
+            self.timing["search_s"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            self.save()
+            if progress:
+                progress(self.ctx.spent, c.budget, best, self.timing["search_s"])
+        t1 = time.perf_counter()
+        theta, rat, key, finalists = search.select(self.ctx, self.candidates,
+                                                   self.method.center(), c.population)
+        self.timing["select_s"] = time.perf_counter() - t1
+        self.result = {"theta": theta, "ratios": rat, "feasible": key[0] == 0,
+                       "finalists": finalists}
+        return self.result
+
+    def history(self) -> list:
+        return [search._record(x) for x in self.candidates]
+
+
+def write_json(path, obj):
+    """Atomic JSON (non-finite floats as strings "inf"/"nan")."""
+    def fix(x):
+        if isinstance(x, dict):
+            return {str(k): fix(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [fix(v) for v in x]
+        if isinstance(x, np.ndarray):
+            return fix(x.tolist())
+        if isinstance(x, np.generic):
+            return fix(x.item())
+        if isinstance(x, float) and not math.isfinite(x):
+            return str(x)
+        return x
+
+    _atomic_write(path, (json.dumps(fix(obj), indent=1) + "\n").encode())
+
+
+__all__ = ["Tuner", "sample_batch", "CheckpointError", "write_json"]
