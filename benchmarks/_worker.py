@@ -40,6 +40,11 @@ def _reset_hwm() -> bool:
 
 
 def _setup():
+    # before JAX starts: spacejax's loop setting, as the CLIs use it (the parent sets the
+    # host device count and, for "xla-default" rows, SPACEJAX_XLA_DEFAULTS=1)
+    from spacejax import xla
+
+    xla.configure(small_loops=True, reproducible=False)
     import jax
 
     jax.config.update("jax_enable_x64", True)  # float64 rows; float32 rows pass dtype
@@ -48,14 +53,10 @@ def _setup():
 
 def _device_info(jax):
     d = jax.local_devices()
-    try:
-        from spacejax import _xla
+    from spacejax import xla
 
-        xla = _xla.state
-    except ImportError:  # pragma: no cover
-        xla = "?"
     return {"n_devices": len(d), "platform": d[0].platform, "device_kind": d[0].device_kind,
-            "xla_setting": xla}
+            "xla_setting": xla.state().get("small_loops", "?")}
 
 
 # --------------------------------------------------------------------------------------

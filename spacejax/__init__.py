@@ -2,11 +2,8 @@
 joint-actuator gain faults and the adaptive sliding-mode fault-tolerant controller
 (SMFTC) of Lei & Chen."""
 
-# before anything can start JAX: one compiled function per rollout loop on CPU (see _xla)
-from . import _xla
-
-_xla.request_small_loop_kernels()
-
+# Re-exports only: importing spacejax changes no global state (XLA_FLAGS included; the
+# command-line tools call spacejax.xla.configure() themselves, see spacejax/xla.py).
 from .dynamics import (angular_momentum, coriolis_matrix, energy, forward_dynamics,
                        inertia_coefficients, kinetic_energy, mass_matrix)
 from .joint import JointModel, base_rate, joint_accelerations, joint_inertia, joint_model

@@ -234,6 +234,9 @@ def main(argv=None) -> int:
     except ValueError as exc:
         return _err(exc)
 
+    from . import xla
+
+    xla_notes = xla.configure(small_loops=True, reproducible=False)  # before JAX starts
     import jax
 
     if args.dtype == "float64":
@@ -255,7 +258,7 @@ def main(argv=None) -> int:
     default_bounds = tuple(float(b) for b in smftc().lam_bounds)
     config = dict(dt=args.dt, t_final=args.t_final, dtype=args.dtype, n_steps=n_steps,
                   decimate=decimate, window_s=window, lam_band=0.1, v0=list(V0),
-                  lam_bounds_projected=list(default_bounds), ctc=CTC_GAINS,
+                  lam_bounds_projected=list(default_bounds), ctc=CTC_GAINS, xla=xla_notes,
                   smftc_gains={f.name: float(np.asarray(getattr(gains, f.name)))
                                for f in dataclasses.fields(gains)})
     try:

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from . import _xla
+from . import xla
 from ._pytree import check_field, is_concrete, pytree_dataclass
 from .controllers import SMFTCGains, ctc, smftc
 from .faults import FaultScenario
@@ -909,51 +909,13 @@ def figure_worst(traj, scenario: dict, title: str):
 # CLI
 # --------------------------------------------------------------------------------------
 
-#: XLA:CPU flag for FMA-free code on x86 (AVX without FMA/AVX2). The rollout's hard-sign
-#: sliding mode amplifies last-bit differences, and whether XLA contracts a*b + c into an FMA
-#: depends on its fusion decisions, which change with batch shape and device count; without
-#: FMA, sweeps are bit-for-bit independent of chunk size, device count and of one-by-one
-#: simulate() calls (measured on this project's CPU: 30-40 % slower since each rollout loop
-#: compiles into one function, see spacejax._xla; 0-20 % before).
-REPRODUCIBLE_XLA_FLAG = "--xla_cpu_max_isa=AVX"
-
-
-def _add_xla_flag(flag: str, key: str) -> str | None:
-    """Append ``flag`` to XLA_FLAGS unless the user's XLA_FLAGS mention ``key`` or JAX has
-    started (then it could no longer take effect); None when added, else the reason."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if key in flags:
-        return "user XLA_FLAGS"
-    started = _xla.backends_started()
-    if started is not False:
-        return ("JAX already initialised: not applied" if started
-                else "unknown JAX state: not applied")
-    os.environ["XLA_FLAGS"] = (flags + " " + flag).strip()
-    return None
-
-
-def _request_reproducible_cpu() -> str:
-    """Add REPRODUCIBLE_XLA_FLAG to XLA_FLAGS if that can still take effect; returns a note
-    for summary.json ("fma-free", "user XLA_FLAGS", or why not)."""
-    if platform.machine().lower() not in ("x86_64", "amd64"):
-        return "not x86: flag not applied"
-    return _add_xla_flag(REPRODUCIBLE_XLA_FLAG, "xla_cpu_max_isa") or "fma-free"
-
-
-def _cpu_count() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
+#: FMA-free code on x86 (see spacejax.xla); kept under its old name
+REPRODUCIBLE_XLA_FLAG = xla.REPRODUCIBLE_FLAG
 
 
 def _request_cpu_devices(n: int) -> str:
-    """Ask XLA for ``n`` host (CPU) devices, so that run_sweep's shard_map runs one shard per
-    core (measured 2.0x for the default CLI sweep on 2 cores against one device);
-    returns a note for summary.json. Harmless on GPU hosts (the sweep uses the default
-    backend's devices)."""
-    return (_add_xla_flag(f"--xla_force_host_platform_device_count={n}",
-                          "xla_force_host_platform_device_count") or f"{n} host devices")
+    """Deprecated (kept for tuning/): ``xla.configure(cpu_devices=n)['cpu_devices']``."""
+    return xla.configure(small_loops=False, reproducible=False, cpu_devices=n)["cpu_devices"]
 
 
 class _UsageError(Exception):
@@ -1128,8 +1090,10 @@ def main(argv=None) -> int:
     except SystemExit as e:  # --help
         return int(e.code or 0)
 
-    cpu_mode = "fma allowed" if a.allow_fma else _request_reproducible_cpu()
-    cpu_devices = _request_cpu_devices(a.cpu_devices or _cpu_count())
+    notes = xla.configure(small_loops=True, reproducible=not a.allow_fma,
+                          cpu_devices=a.cpu_devices or xla.cpu_count())
+    cpu_mode = "fma allowed" if a.allow_fma else notes["reproducible"]
+    cpu_devices = notes["cpu_devices"]
     jax.config.update("jax_enable_x64", True)  # sample in float64; the rollout uses --dtype
     if float(dist.onset_max) >= a.t_final:
         print(f"spacejax.sweep: note: fault onsets up to {float(dist.onset_max):g} s reach past "
@@ -1192,7 +1156,7 @@ def main(argv=None) -> int:
         gains_used = {f.name: float(getattr(controller.gains, f.name))
                       for f in dataclasses.fields(SMFTCGains)}
     config = {**res.config, "n": a.n, "seed": a.seed, "cpu_codegen": cpu_mode,
-              "cpu_devices": cpu_devices, "xla_small_loop_kernels": _xla.state,
+              "cpu_devices": cpu_devices, "xla_small_loop_kernels": notes["small_loops"],
               "xla_flags": os.environ.get("XLA_FLAGS", ""), "gains": gains_used,
               "distribution": dist.to_dict()}
     summary = {"config": config, "summary": res.summary(),

@@ -358,6 +358,9 @@ def test_cli_shards_over_requested_cpu_devices(tmp_path):
     assert r.returncode == 0, r.stderr
     s = json.loads((out / "summary.json").read_text())
     assert s["config"]["n_devices"] == 2 and s["config"]["cpu_devices"] == "2 host devices"
+    # the CLI applies spacejax's XLA setting itself (import spacejax does not)
+    assert s["config"]["xla_small_loop_kernels"] == "applied"
+    assert sj.xla.SMALL_LOOP_FLAG in s["config"]["xla_flags"].split()
 
 
 def test_cli_existing_out_dir_needs_force(tmp_path, capsys):

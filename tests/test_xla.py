@@ -1,5 +1,6 @@
-"""spacejax's XLA:CPU setting (spacejax/_xla.py): when importing spacejax adds it to
-XLA_FLAGS, when it leaves the user's flags alone, and that it does not change results.
+"""spacejax's XLA:CPU options (spacejax/xla.py): ``import spacejax`` changes nothing, when
+``xla.configure()`` adds the flags to XLA_FLAGS, when it leaves the user's flags alone, that
+the CLIs apply them, and that the loop setting does not change results.
 
 Each case runs in a fresh interpreter, since XLA_FLAGS only count before JAX starts."""
 
@@ -13,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spacejax import _xla
+from spacejax import xla
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -23,39 +24,90 @@ with warnings.catch_warnings(record=True) as w:
     warnings.simplefilter("always")
     {before}
     import spacejax
-    from spacejax import _xla
-print(json.dumps({{"state": _xla.state, "flags": os.environ.get("XLA_FLAGS", ""),
+    from spacejax import xla
+    notes = xla.configure({kw})
+print(json.dumps({{"state": notes["small_loops"], "notes": notes,
+                  "flags": os.environ.get("XLA_FLAGS", ""),
                   "warnings": [str(x.message) for x in w]}}))
 """
 
 
-def _report(before="pass", **env_changes):
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", _xla.OPT_OUT_ENV)}
-    env.update(JAX_PLATFORMS="cpu", **env_changes)
-    p = subprocess.run([sys.executable, "-c", _REPORT.format(before=before)], env=env, cwd=ROOT,
+def _clean_env(**changes):
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", xla.OPT_OUT_ENV)}
+    env.update(JAX_PLATFORMS="cpu", **changes)
+    return env
+
+
+def _report(before="pass", kw="reproducible=False", **env_changes):
+    env = _clean_env(**env_changes)
+    p = subprocess.run([sys.executable, "-c", _REPORT.format(before=before, kw=kw)], env=env, cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr[-2000:]
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-def test_import_adds_the_flag_to_a_clean_environment():
+_IMPORT_ONLY = """
+import json, os
+before = dict(os.environ)
+import spacejax, spacejax.sweep, spacejax.controllers, spacejax.xla
+from jax._src import xla_bridge
+print(json.dumps({"same": dict(os.environ) == before, "state": spacejax.xla.state(),
+                  "started": xla_bridge.backends_are_initialized()}))
+"""
+
+
+def test_import_spacejax_leaves_the_environment_unchanged():
+    for env in (_clean_env(), _clean_env(XLA_FLAGS="--xla_cpu_max_isa=AVX")):
+        p = subprocess.run([sys.executable, "-c", _IMPORT_ONLY], env=env, cwd=ROOT,
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, p.stderr[-2000:]
+        r = json.loads(p.stdout.strip().splitlines()[-1])
+        # nothing written, nothing started: configure() can still take effect afterwards
+        assert r == {"same": True, "state": {}, "started": False}
+
+
+def test_configure_adds_the_flag_to_a_clean_environment():
     r = _report()
     assert r["state"] == "applied"
-    assert r["flags"].split() == [_xla.SMALL_LOOP_FLAG]
+    assert r["flags"].split() == [xla.SMALL_LOOP_FLAG]
+    assert r["notes"] == {"small_loops": "applied", "reproducible": "off", "cpu_devices": "off"}
     assert r["warnings"] == []
+
+
+@pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"),
+                    reason="FMA-free code generation (--xla_cpu_max_isa=AVX) is x86 only")
+def test_configure_all_settings_and_respects_user_flags():
+    r = _report(kw="cpu_devices=3")
+    assert r["notes"] == {"small_loops": "applied", "reproducible": "fma-free",
+                          "cpu_devices": "3 host devices"}
+    assert r["flags"].split() == [xla.SMALL_LOOP_FLAG, xla.REPRODUCIBLE_FLAG,
+                                  "--xla_force_host_platform_device_count=3"]
+    mine = "--xla_cpu_max_isa=AVX2 --xla_force_host_platform_device_count=1"
+    r = _report(kw="cpu_devices=3", XLA_FLAGS=mine)
+    assert r["notes"]["reproducible"] == r["notes"]["cpu_devices"] == "user XLA_FLAGS: not applied"
+    assert r["flags"].split() == mine.split() + [xla.SMALL_LOOP_FLAG]
+
+
+def test_configure_rejects_a_bad_device_count():
+    with pytest.raises(ValueError, match="cpu_devices = 0 is invalid"):
+        xla.configure(cpu_devices=0)
+
+
+def test_cpu_count():
+    assert isinstance(xla.cpu_count(), int) and xla.cpu_count() >= 1
 
 
 def test_flag_is_kept_next_to_other_user_flags():
     r = _report(XLA_FLAGS="--xla_cpu_max_isa=AVX")
     assert r["state"] == "applied"
-    assert r["flags"].split() == ["--xla_cpu_max_isa=AVX", _xla.SMALL_LOOP_FLAG]
+    assert r["flags"].split() == ["--xla_cpu_max_isa=AVX", xla.SMALL_LOOP_FLAG]
 
 
 def test_opt_out_leaves_xla_flags_alone_and_drops_an_inherited_flag():
     r = _report(SPACEJAX_XLA_DEFAULTS="1")
     assert r["state"] == "SPACEJAX_XLA_DEFAULTS set: not applied" and r["flags"] == ""
     # a child of a spacejax process inherits the flag in XLA_FLAGS: the opt-out removes it
-    r = _report(SPACEJAX_XLA_DEFAULTS="1", XLA_FLAGS=f"--xla_cpu_max_isa=AVX {_xla.SMALL_LOOP_FLAG}")
+    r = _report(SPACEJAX_XLA_DEFAULTS="1", XLA_FLAGS=f"--xla_cpu_max_isa=AVX {xla.SMALL_LOOP_FLAG}")
     assert r["flags"] == "--xla_cpu_max_isa=AVX"
 
 
@@ -69,15 +121,16 @@ def test_user_extra_options_are_not_touched():
 def test_jax_started_first_gives_a_warning_and_no_flag():
     r = _report(before="import jax; jax.devices()")
     assert r["state"] == "JAX already initialised: not applied"
-    assert _xla.SMALL_LOOP_FLAG not in r["flags"]
-    assert len(r["warnings"]) == 1 and "import spacejax before" in r["warnings"][0]
+    assert xla.SMALL_LOOP_FLAG not in r["flags"]
+    assert len(r["warnings"]) == 1 and "called after JAX started" in r["warnings"][0]
 
 
 _SWEEP = """
 import sys, numpy as np, jax
 jax.config.update("jax_enable_x64", sys.argv[2] == "float64")
-from spacejax import sweep as sw, _xla
-assert _xla.state == sys.argv[3], _xla.state
+from spacejax import sweep as sw, xla
+state = xla.configure(reproducible=False)["small_loops"]
+assert state == sys.argv[3], state
 sc = sw.sample_scenarios(3, 16)
 r = sw.run_sweep(sc, "smftc", t_final=2.0, dt=2e-3, chunk_size=16, progress=False)
 np.savez(sys.argv[1], **r.metrics._asdict())
@@ -104,3 +157,14 @@ def test_setting_does_not_change_results(tmp_path, dtype):
     for name in out["on"].files:
         np.testing.assert_array_equal(out["on"][name], out["off"][name], err_msg=name)
     assert np.isfinite(out["on"]["rms_error"]).all()
+
+
+def test_paper_cli_applies_its_setting(tmp_path):
+    """python -m spacejax.paper calls xla.configure() itself (import spacejax does not)."""
+    out = tmp_path / "p"
+    p = subprocess.run([sys.executable, "-m", "spacejax.paper", "--out", str(out), "--t-final",
+                        "0.1", "--dt", "0.01", "--dtype", "float32"], env=_clean_env(MPLBACKEND="Agg"),
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    cfg = json.loads((out / "metrics.json").read_text())["config"]
+    assert cfg["xla"] == {"small_loops": "applied", "reproducible": "off", "cpu_devices": "off"}
