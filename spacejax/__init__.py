@@ -18,15 +18,17 @@ __all__ = [
     "JointModel", "joint_model", "joint_inertia", "base_rate", "joint_accelerations",
 ]
 
-from .controllers import (CTC, SMFTC, ControlInfo, Observation, RefSample, SMFTCGains,
-                          SMFTCState, ctc, paper_gains, smftc)
+from .controllers import (CTC, DEFAULT_LAM_BOUNDS, DEFAULT_LAM_HAT0, DEFAULT_V0, SMFTC,
+                          ControlInfo, Observation, RefSample, SMFTCGains, SMFTCState, ctc,
+                          paper_gains, smftc, with_initial_state)
 from .faults import FaultScenario, fault_gains, no_fault, paper_fault, step_fault
 from .reference import SineReference, paper_reference, sine_reference
 from .rollout import Metrics, PlantState, Trajectory, initial_state, simulate
 
 __all__ += [
     "SMFTCGains", "paper_gains", "smftc", "ctc", "SMFTC", "CTC", "SMFTCState", "Observation",
-    "RefSample", "ControlInfo",
+    "RefSample", "ControlInfo", "DEFAULT_V0", "DEFAULT_LAM_HAT0", "DEFAULT_LAM_BOUNDS",
+    "with_initial_state",
     "FaultScenario", "step_fault", "paper_fault", "no_fault", "fault_gains",
     "SineReference", "sine_reference", "paper_reference",
     "simulate", "initial_state", "PlantState", "Trajectory", "Metrics",

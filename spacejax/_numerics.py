@@ -8,6 +8,10 @@ three-part Cody-Waite split of pi/2; Taylor polynomials of degree 15/16 (float64
 ``materialize`` forces a value into its own buffer: XLA on CPU otherwise fuses the
 producer into every consumer and recomputes it in each (an identity ``lax.cond`` on an
 unbatched run-time predicate is a kernel boundary; ``optimization_barrier`` is not on CPU).
+
+``smooth_sign``, ``ste_sign`` and ``safe_sqrt_abs`` are the sign and square-root functions
+of the sliding-mode law with the derivatives that gradient-based tuning needs; they are
+public through :mod:`spacejax.controllers`.
 """
 
 from __future__ import annotations
@@ -68,3 +72,37 @@ def materialize(tree, pred):
     """Identity on ``tree``; ``pred`` must be an unbatched run-time boolean that is True."""
     # The false branch differs so that XLA cannot fold the conditional away.
     return jax.lax.cond(pred, lambda t: t, lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), tree)
+
+
+@jax.custom_jvp
+def ste_sign(S, width):
+    """sgn(S) forward; the derivative of tanh(S / width) backward (straight-through)."""
+    return jnp.sign(S)
+
+
+@ste_sign.defjvp
+def _ste_sign_jvp(primals, tangents):
+    S, width = primals
+    dS, dw = tangents
+    u = S / width
+    sech2 = 1.0 - jnp.tanh(u) ** 2
+    return jnp.sign(S), sech2 * (dS - u * dw) / width
+
+
+def smooth_sign(S, kind: str, width):
+    """sgn(S) (``"hard"``), a boundary-layer surrogate of half-width ``width`` (``"tanh"``,
+    ``"sat"``), or ``"ste"``: the true sign with the tanh derivative for gradients."""
+    if kind == "hard":
+        return jnp.sign(S)
+    if kind == "ste":
+        return ste_sign(S, jnp.asarray(width, S.dtype))
+    if kind == "tanh":
+        return jnp.tanh(S / width)
+    return jnp.clip(S / width, -1.0, 1.0)  # "sat"
+
+
+def safe_sqrt_abs(S):
+    """sqrt(|S|) whose derivative at S = 0 is 0 rather than inf (double-where trick)."""
+    a = jnp.abs(S)
+    pos = a > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, a, 1.0)), 0.0)

@@ -83,7 +83,9 @@ def _sym3(d00, d01, d02, d11, d12, d22):
                       jnp.stack([d02, d12, d22])])
 
 
-def _coriolis_closed(E, trig, qd):
+def coriolis_closed(E, trig, qd):
+    """Closed-form 3x3 Coriolis/centrifugal matrix H(q, qd) from the inertia coefficients
+    ``E`` and ``joint_trig(q)``."""
     h = coriolis_entries(E, trig, qd)
     return jnp.stack([jnp.stack(h[0:3]), jnp.stack(h[3:6]), jnp.stack(h[6:9])])
 
@@ -160,7 +162,7 @@ def coriolis_matrix(robot: RobotParams, q, qd, *, method: str = "closed"):
     q, qd = jnp.asarray(q), jnp.asarray(qd)
     if method == "energy":
         return christoffel(lambda x: _mass_energy(robot, x), q) @ qd
-    return _coriolis_closed(inertia_coefficients(robot), joint_trig(q), qd)
+    return coriolis_closed(inertia_coefficients(robot), joint_trig(q), qd)
 
 
 def _adjugate3(d00, d01, d02, d11, d12, d22):

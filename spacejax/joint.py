@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .dynamics import _coriolis_closed, inertia_coefficients, joint_trig, mass_entries
+from .dynamics import coriolis_closed, inertia_coefficients, joint_trig, mass_entries
 from .params import RobotParams
 
 
@@ -34,7 +34,9 @@ class JointModel(NamedTuple):
     phi: jax.Array
 
 
-def _dbar_entries(E, c1, c12, c2):
+def dbar_entries(E, c1, c12, c2):
+    """(Dbar11, Dbar12, Dbar22) of the joint-space inertia eq. (12), from the inertia
+    coefficients ``E`` and the cosines c1, c12, c2 (scalars or batch vectors)."""
     d00, d01, d02, d11, d12, d22 = mass_entries(E, c1, c12, c2)
     inv = 1.0 / d00
     return d11 - d01 * d01 * inv, d12 - d01 * d02 * inv, d22 - d02 * d02 * inv
@@ -44,7 +46,7 @@ def dbar_hbar_entries(E, trig, qd_r):
     """As :func:`dbar_and_hbar`, with Hbar as nested tuples of scalars ((h11, h12), (h21, h22))."""
     c1, s1, c2, s2, c12, s12 = trig
     z = jnp.zeros_like(c1)
-    f = lambda a, b, c: _dbar_entries(E, a, b, c)
+    f = lambda a, b, c: dbar_entries(E, a, b, c)
     b, db1 = jax.jvp(f, (c1, c12, c2), (-s1, -s12, z))
     _, db2 = jax.jvp(f, (c1, c12, c2), (z, -s12, -s2))
     # dB[k][i][j] = d Dbar_ij / d theta_{k+1}
@@ -74,7 +76,7 @@ def inv_sym2(b11, b12, b22):
 def joint_inertia(robot: RobotParams, q):
     """Dbar(q) (2, 2) [kg m^2], eq. (12)."""
     c1, _, c2, _, c12, _ = joint_trig(jnp.asarray(q))
-    b11, b12, b22 = _dbar_entries(inertia_coefficients(robot), c1, c12, c2)
+    b11, b12, b22 = dbar_entries(inertia_coefficients(robot), c1, c12, c2)
     return jnp.stack([jnp.stack([b11, b12]), jnp.stack([b12, b22])])
 
 
@@ -86,7 +88,7 @@ def joint_model(robot: RobotParams, q, qd) -> JointModel:
     c1, _, c2, _, c12, _ = trig
     (b11, b12, b22), Hbar = dbar_and_hbar(E, trig, qd[1:])
     d00, d01, d02, *_ = mass_entries(E, c1, c12, c2)
-    hqd = _coriolis_closed(E, trig, qd) @ qd
+    hqd = coriolis_closed(E, trig, qd) @ qd
     # eq. (12): Cbar = (H2. - D21 D11^-1 H1.) qd, written with the Coriolis vector H qd
     Cbar = hqd[1:] - jnp.stack([d01, d02]) * (hqd[0] / d00)
     Dbar = jnp.stack([jnp.stack([b11, b12]), jnp.stack([b12, b22])])

@@ -22,12 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
+from .controllers import DEFAULT_LAM_BOUNDS, DEFAULT_LAM_HAT0, DEFAULT_V0
+
 CASES = (
     # key, title, fault factory name, lam_hat0, figure numbers (tracking, sliding, estimate)
-    ("5.1", "case 5.1 (no fault)", "no_fault", (1.5, 1.5), (2, 3, 4)),
+    ("5.1", "case 5.1 (no fault)", "no_fault", DEFAULT_LAM_HAT0, (2, 3, 4)),
     ("5.2", "case 5.2 (faults of eq. (38))", "paper_fault", (0.5, 0.8), (5, 6, 7)),
 )
-V0 = (0.1, 0.1)
+V0 = DEFAULT_V0  # Section 5
 CTC_GAINS = dict(kp=10.0, kv=6.0)
 DECIMATE = 10
 CONTROLLERS = (
@@ -255,7 +257,7 @@ def main(argv=None) -> int:
     window = min(5.0, args.t_final)
     robot = paper_robot()
     gains = paper_gains()
-    default_bounds = tuple(float(b) for b in smftc().lam_bounds)
+    default_bounds = tuple(float(b) for b in DEFAULT_LAM_BOUNDS)
     config = dict(dt=args.dt, t_final=args.t_final, dtype=args.dtype, n_steps=n_steps,
                   decimate=decimate, window_s=window, lam_band=0.1, v0=list(V0),
                   lam_bounds_projected=list(default_bounds), ctc=CTC_GAINS, xla=xla_notes,

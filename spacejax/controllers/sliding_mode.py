@@ -1,26 +1,32 @@
-"""Controllers with one interface: ``init(dtype) -> state`` and
-``step(state, obs, ref, model, dt) -> (tau, state, info)``.
+"""The adaptive sliding-mode fault-tolerant controller (SMFTC) of eqs. (16)-(20).
 
-* :func:`smftc` is the adaptive sliding-mode fault-tolerant controller of eqs. (16)-(20).
-* :func:`ctc` is the computed-torque baseline of eq. (37), using the nominal model.
-
-Controllers are pytrees (gains are leaves), so ``vmap`` over gains, ``grad`` w.r.t. gains
-and batches of controllers need no special code.
+Its default initial state and projection are the public constants :data:`DEFAULT_V0`,
+:data:`DEFAULT_LAM_HAT0` and :data:`DEFAULT_LAM_BOUNDS` (Section 5 of the paper), the one
+place that states them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._pytree import check_field, positive_finite, pytree_dataclass, repr_with_units
-from .dynamics import coriolis_entries, inertia_coefficients, joint_trig, mass_entries
-from .joint import _dbar_entries, dbar_hbar_entries, inv_sym2
+from .._numerics import safe_sqrt_abs, smooth_sign
+from .._pytree import check_field, positive_finite, pytree_dataclass, repr_with_units
+from ..dynamics import inertia_coefficients, joint_trig
+from ..joint import dbar_hbar_entries, inv_sym2
+from .base import ControlInfo, Observation, RefSample
 
 SIGNS = ("hard", "tanh", "sat", "ste")
+#: initial v of eq. (19) (Section 5)
+DEFAULT_V0 = (0.1, 0.1)
+#: initial fault estimate lam_hat (Section 5, case 5.1; case 5.2 uses (0.5, 0.8))
+DEFAULT_LAM_HAT0 = (1.5, 1.5)
+#: (lo, hi) projection of lam_hat after each update
+DEFAULT_LAM_BOUNDS = (0.1, 2.0)
 
 
 @pytree_dataclass
@@ -56,66 +62,9 @@ def paper_gains() -> SMFTCGains:
     return SMFTCGains(k11=0.15, k12=0.8, k21=0.1, k22=0.2, alpha=4.5, Gamma=0.1, eps=3.0)
 
 
-class Observation(NamedTuple):
-    """What a controller measures at a sample: time [s], q (3,) [rad], qd (3,) [rad/s]."""
-
-    t: jax.Array
-    q: jax.Array
-    qd: jax.Array
-
-
-class RefSample(NamedTuple):
-    """Desired joint angle, rate and acceleration, each (2,)."""
-
-    q: jax.Array
-    qd: jax.Array
-    qdd: jax.Array
-
-
-class ControlInfo(NamedTuple):
-    """Per-sample outputs for logs: sliding variable S (2,) and fault estimate lam_hat (2,)."""
-
-    S: jax.Array
-    lam_hat: jax.Array
-
-
 class SMFTCState(NamedTuple):
     v: jax.Array  # (2,) super-twisting integral term, eq. (19)
     lam_hat: jax.Array  # (2,) diagonal of Lambda_hat, eq. (20)
-
-
-@jax.custom_jvp
-def ste_sign(S, width):
-    """sgn(S) forward; the derivative of tanh(S / width) backward (straight-through)."""
-    return jnp.sign(S)
-
-
-@ste_sign.defjvp
-def _ste_sign_jvp(primals, tangents):
-    S, width = primals
-    dS, dw = tangents
-    u = S / width
-    sech2 = 1.0 - jnp.tanh(u) ** 2
-    return jnp.sign(S), sech2 * (dS - u * dw) / width
-
-
-def smooth_sign(S, kind: str, width):
-    """sgn(S) (``"hard"``), a boundary-layer surrogate of half-width ``width`` (``"tanh"``,
-    ``"sat"``), or ``"ste"``: the true sign with the tanh derivative for gradients."""
-    if kind == "hard":
-        return jnp.sign(S)
-    if kind == "ste":
-        return ste_sign(S, jnp.asarray(width, S.dtype))
-    if kind == "tanh":
-        return jnp.tanh(S / width)
-    return jnp.clip(S / width, -1.0, 1.0)  # "sat"
-
-
-def safe_sqrt_abs(S):
-    """sqrt(|S|) whose derivative at S = 0 is 0 rather than inf (double-where trick)."""
-    a = jnp.abs(S)
-    pos = a > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, a, 1.0)), 0.0)
 
 
 @pytree_dataclass(static=("sign",))
@@ -169,11 +118,8 @@ class SMFTC:
             S=st(S), lam_hat=state.lam_hat)
 
 
-_DEFAULT_BOUNDS = (0.1, 2.0)
-
-
-def smftc(gains: SMFTCGains | None = None, *, v0=(0.1, 0.1), lam_hat0=(1.5, 1.5), sign="hard",
-          sign_width=0.05, lam_bounds=_DEFAULT_BOUNDS) -> SMFTC:
+def smftc(gains: SMFTCGains | None = None, *, v0=DEFAULT_V0, lam_hat0=DEFAULT_LAM_HAT0,
+          sign="hard", sign_width=0.05, lam_bounds=DEFAULT_LAM_BOUNDS) -> SMFTC:
     """The SMFTC of eqs. (16)-(20).
 
     Args:
@@ -214,51 +160,11 @@ def smftc(gains: SMFTCGains | None = None, *, v0=(0.1, 0.1), lam_hat0=(1.5, 1.5)
                  sign_width=arr(sign_width), sign=sign)
 
 
-@pytree_dataclass
-class CTC:
-    """Computed-torque baseline of eq. (37) on the nominal model, blind to Lambda.
-
-    ``s_eps`` only sets the S = ed + s_eps e that is logged for comparison with SMFTC.
-    """
-
-    kp: object
-    kv: object
-    s_eps: object
-
-    def __repr__(self):
-        return repr_with_units(self, {"kp": "1/s^2", "kv": "1/s", "s_eps": "1/s"})
-
-    def init(self, dtype=None):
-        return ()
-
-    def step(self, state, obs: Observation, ref: RefSample, model, dt):
-        """One sample of eq. (37): (tau, state, info)."""
-        q, qd = obs.q, obs.qd  # joint by joint on scalars, as in SMFTC.step
-        e = tuple(q[1 + i] - ref.q[i] for i in range(2))
-        ed = tuple(qd[1 + i] - ref.qd[i] for i in range(2))
-        E = inertia_coefficients(model)
-        trig = joint_trig(q)
-        c1, _, c2, _, c12, _ = trig
-        d00, d01, d02, *_ = mass_entries(E, c1, c12, c2)
-        b11, b12, b22 = _dbar_entries(E, c1, c12, c2)
-        w = (qd[0], qd[1], qd[2])
-        h = coriolis_entries(E, trig, w)
-        hqd = [h[3 * i] * w[0] + h[3 * i + 1] * w[1] + h[3 * i + 2] * w[2] for i in range(3)]
-        cbar = (hqd[1] - d01 * (hqd[0] / d00), hqd[2] - d02 * (hqd[0] / d00))  # eq. (12)
-        a = tuple(ref.qdd[i] - self.kv * ed[i] - self.kp * e[i] for i in range(2))
-        tau = (b11 * a[0] + b12 * a[1] + cbar[0], b12 * a[0] + b22 * a[1] + cbar[1])  # eq. (37)
-        S = jnp.stack([ed[i] + self.s_eps * e[i] for i in range(2)])
-        return jnp.stack(tau), state, ControlInfo(S=S, lam_hat=jnp.ones_like(S))
-
-
-def ctc(kp=10.0, kv=6.0, *, s_eps=3.0) -> CTC:
-    """Computed-torque controller tau = Dbar (qdd_d - kv ed - kp e) + Cbar, eq. (37).
-
-    Args:
-      kp: position gain [1/s^2] (Section 5: 10). kv: rate gain [1/s] (Section 5: 6).
-      s_eps: slope of the S logged for plots (SMFTC's eps = 3 by default).
-    """
-    positive_finite("ctc", "kp", kp)
-    positive_finite("ctc", "kv", kv)
-    positive_finite("ctc", "s_eps", s_eps)
-    return CTC(kp=np.asarray(kp, float), kv=np.asarray(kv, float), s_eps=np.asarray(s_eps, float))
+def with_initial_state(controller, lam_hat0=None, v0=None):
+    """``controller`` with its initial fault estimate and/or v replaced (an SMFTC), or
+    unchanged (None values, or a controller without that state, such as CTC). Works on
+    traced values, e.g. per scenario inside ``vmap``; no validation."""
+    if not isinstance(controller, SMFTC):
+        return controller
+    kw = {k: v for k, v in (("lam_hat0", lam_hat0), ("v0", v0)) if v is not None}
+    return dataclasses.replace(controller, **kw) if kw else controller
