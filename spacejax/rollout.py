@@ -14,6 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import metrics
 from .controllers import Observation, RefSample
 from ._numerics import materialize
 from .dynamics import accelerations, inertia_coefficients, joint_trig, mass_entries
@@ -22,8 +23,8 @@ from .joint import base_rate
 from .params import RobotParams
 from .reference import SineReference, evaluate, paper_reference
 
-OK, NONFINITE, BOUND = 0, 1, 2
-STATUS_NAMES = {OK: "ok", NONFINITE: "non-finite", BOUND: "bound exceeded"}
+# Metrics and the status codes live in spacejax.metrics (re-exported here for old imports)
+from .metrics import BOUND, NONFINITE, OK, STATUS_NAMES, Metrics  # noqa: E402,F401
 
 
 class PlantState(NamedTuple):
@@ -31,32 +32,6 @@ class PlantState(NamedTuple):
 
     q: jax.Array
     qd: jax.Array
-
-
-class Metrics(NamedTuple):
-    """Scalar and per-joint (2,) summaries of one run (units in brackets).
-
-    Windows: ``all`` is the whole run; ``post`` starts at the first fault onset (the whole
-    run when nothing fails); ``last`` is the final ``window`` seconds.
-    """
-
-    rms_error: jax.Array  # (2,) [rad] whole run
-    rms_error_post: jax.Array  # (2,) [rad] after the first fault
-    rms_error_last: jax.Array  # (2,) [rad] last window
-    max_error: jax.Array  # (2,) [rad]
-    max_error_post: jax.Array  # (2,) [rad]
-    itae: jax.Array  # (2,) int t |e| dt [rad s^2]
-    itae_post: jax.Array  # (2,) int (t - t_post) |e| dt over t >= t_post [rad s^2]
-    max_tau: jax.Array  # (2,) max |tau| [N m]
-    control_effort: jax.Array  # (2,) int tau^2 dt [N^2 m^2 s]
-    chattering: jax.Array  # (2,) total variation of tau per second [N m / s]
-    lam_error_last: jax.Array  # (2,) mean |lam_hat - lam| over the last window
-    lam_settling_time: jax.Array  # (2,) time after the joint's onset until |lam_hat - lam|
-    #                              stays below ``lam_band`` [s]; inf if it never does,
-    #                              NaN for a joint that does not fail (not applicable)
-    max_momentum: jax.Array  # () max |D[0,:] qd| [kg m^2/s]
-    status: jax.Array  # () int: 0 ok, 1 non-finite, 2 bound exceeded
-    t_fail: jax.Array  # () time of divergence [s], inf if none
 
 
 class Trajectory(NamedTuple):
@@ -97,37 +72,6 @@ def initial_state(robot: RobotParams, reference: SineReference | None = None, *,
     qd_r = jnp.asarray(qd_r, q_d0.dtype)
     w0 = base_rate(robot, q, qd_r)
     return PlantState(q=q, qd=jnp.concatenate([jnp.reshape(w0, (1,)), qd_r]))
-
-
-class _Acc(NamedTuple):
-    """Running sums of :class:`Metrics`; per-joint fields are pairs of scalars."""
-
-    sse: tuple
-    sse_post: tuple
-    sse_last: tuple
-    max_e: tuple
-    max_e_post: tuple
-    itae: tuple
-    itae_post: tuple
-    max_tau: tuple
-    effort: tuple
-    tv: tuple
-    tau_prev: tuple
-    lam_err_last: tuple
-    last_out: tuple
-    max_mom: jax.Array
-    status: jax.Array
-    t_fail: jax.Array
-
-
-_PAIRS = _Acc._fields[:13]
-
-
-def _zeros_acc(dtype):
-    z = (jnp.zeros((), dtype),) * 2
-    return _Acc(*([z] * 12), last_out=(jnp.full((), -jnp.inf, dtype),) * 2,
-                max_mom=jnp.zeros((), dtype), status=jnp.zeros((), jnp.int32),
-                t_fail=jnp.full((), jnp.inf, dtype))
 
 
 def _rk4(E, fault, q, w, tau, t, dt, bar, trig0):
@@ -221,75 +165,20 @@ def _make_step(robot, model, controller, fault, reference, dt, t_post, t_last, l
         sel = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), new, old)
         x_next = sel((q_new, w_new), (q, w))
         cs_next = sel(cs_new_flat, cs_flat)
-        wt = jnp.where(alive, dt, 0.0)
-        post = t >= t_post
-        last = t >= t_last
-        first = k == 0
-        lam_hat = (info.lam_hat[0], info.lam_hat[1])
-        new = {f: [] for f in _PAIRS}
-        for j in range(2):  # per joint, on scalars
-            tau_m = jnp.where(alive, tau[j], 0.0)
-            e_m = jnp.where(alive, e[j], 0.0)
-            ae = jnp.abs(e_m)
-            lam_err = jnp.abs(lam_hat[j] - lam[j])
-            out = (lam_err > lam_band) & (t >= t_onset[j]) & (lam_true_final[j] < 1)
-            a = {f: getattr(acc, f)[j] for f in _PAIRS}
-            for f, v in dict(
-                sse=a["sse"] + wt * e_m**2,
-                sse_post=a["sse_post"] + jnp.where(post, wt, 0.0) * e_m**2,
-                sse_last=a["sse_last"] + jnp.where(last, wt, 0.0) * e_m**2,
-                max_e=jnp.maximum(a["max_e"], ae),
-                max_e_post=jnp.maximum(a["max_e_post"], jnp.where(post, ae, 0.0)),
-                itae=a["itae"] + wt * t * ae,
-                itae_post=a["itae_post"] + jnp.where(post, wt * (t - t_post), 0.0) * ae,
-                max_tau=jnp.maximum(a["max_tau"], jnp.abs(tau_m)),
-                effort=a["effort"] + wt * tau_m**2,
-                tv=a["tv"] + jnp.where(first | ~alive, 0.0, jnp.abs(tau_m - a["tau_prev"])),
-                tau_prev=tau_m,
-                lam_err_last=a["lam_err_last"] + jnp.where(last & alive, dt, 0.0) * lam_err,
-                last_out=jnp.where(out & alive, t, a["last_out"]),
-            ).items():
-                new[f].append(v)
-        c1, _, c2, _, c12, _ = trig0
-        d00, d01, d02, *_ = mass_entries(E_plant, c1, c12, c2)
-        mom = d00 * w[0] + d01 * w[1] + d02 * w[2]  # angular momentum D[0, :] qd
-        acc = _Acc(**{f: tuple(v) for f, v in new.items()},
-                   max_mom=jnp.maximum(acc.max_mom, jnp.where(alive, jnp.abs(mom), 0.0)),
-                   status=status, t_fail=t_fail)
+
+        def momentum():  # angular momentum D[0, :] qd at the step's start
+            c1, _, c2, _, c12, _ = trig0
+            d00, d01, d02, *_ = mass_entries(E_plant, c1, c12, c2)
+            return d00 * w[0] + d01 * w[1] + d02 * w[2]
+
+        acc = metrics.update(acc, k=k, t=t, dt=dt, alive=alive, e=e, tau=tau, lam=lam,
+                             lam_hat=info.lam_hat, momentum=momentum,
+                             status=status, t_fail=t_fail, t_post=t_post, t_last=t_last,
+                             t_onset=t_onset, lam_final=lam_true_final, lam_band=lam_band)
         rec = (t, obs.q, obs.qd, tau_v, info.S, lam, info.lam_hat, jnp.stack(e))
         return (x_next, cs_next, acc), rec
 
     return step
-
-
-def _finish(acc: _Acc, t_final, t_post, t_last, dt, fault) -> Metrics:
-    acc = acc._replace(**{f: jnp.stack(getattr(acc, f)) for f in _PAIRS})
-    dtype = acc.sse.dtype
-    diverged = acc.status != OK
-    bad = lambda v: jnp.where(diverged, jnp.inf, v)
-    span = lambda a: jnp.maximum(a, dt)
-    t_onset = jnp.asarray(fault.t_fault, dtype)
-    faulty = jnp.asarray(fault.lam) < 1
-    never_settled = acc.last_out >= t_final - 1.5 * dt
-    settle = jnp.where(faulty, jnp.maximum(acc.last_out + dt - t_onset, 0.0), jnp.nan)
-    settle = jnp.where(faulty & never_settled, jnp.inf, settle)
-    return Metrics(
-        rms_error=bad(jnp.sqrt(acc.sse / t_final)),
-        rms_error_post=bad(jnp.sqrt(acc.sse_post / span(t_final - t_post))),
-        rms_error_last=bad(jnp.sqrt(acc.sse_last / span(t_final - t_last))),
-        max_error=bad(acc.max_e),
-        max_error_post=bad(acc.max_e_post),
-        itae=bad(acc.itae),
-        itae_post=bad(acc.itae_post),
-        max_tau=acc.max_tau,
-        control_effort=acc.effort,
-        chattering=acc.tv / t_final,
-        lam_error_last=bad(acc.lam_err_last / span(t_final - t_last)),
-        lam_settling_time=bad(settle),
-        max_momentum=acc.max_mom,
-        status=acc.status,
-        t_fail=acc.t_fail,
-    )
 
 
 def _cast(tree, dtype):
@@ -312,7 +201,7 @@ def _rollout(robot, model, controller, fault, reference, x0, *, n_steps, dt, dec
     step = _make_step(robot, model, controller, fault, reference, dt, t_post, t_last, lam_band,
                       bounds, jax.tree_util.tree_map(
                           lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.result_type(a)), cs0))
-    carry = ((_scalars(x0.q), _scalars(x0.qd)), _split_tree(cs0), _zeros_acc(dtype))
+    carry = ((_scalars(x0.q), _scalars(x0.qd)), _split_tree(cs0), metrics.init(dtype))
     if metrics_only:
         def body(c, k):
             c, _ = step(c, k)
@@ -329,14 +218,16 @@ def _rollout(robot, model, controller, fault, reference, x0, *, n_steps, dt, dec
         if checkpoint is not None:
             block = jax.checkpoint(block)
         carry, _ = jax.lax.scan(block, carry, jnp.arange(n_steps // blk, dtype=jnp.int32))
-        return _finish(carry[2], t_final, t_post, t_last, dt, fault)
+        return metrics.finalize(carry[2], t_final=t_final, t_post=t_post, t_last=t_last, dt=dt,
+                                fault=fault)
 
     def block(c, kb):
         c, recs = jax.lax.scan(step, c, kb * decimate + jnp.arange(decimate, dtype=jnp.int32))
         return c, jax.tree_util.tree_map(lambda r: r[0], recs)
 
     carry, recs = jax.lax.scan(block, carry, jnp.arange(n_steps // decimate, dtype=jnp.int32))
-    m = _finish(carry[2], t_final, t_post, t_last, dt, fault)
+    m = metrics.finalize(carry[2], t_final=t_final, t_post=t_post, t_last=t_last, dt=dt,
+                                fault=fault)
     t, q, qd, tau, S, lam, lam_hat, e = recs
     return Trajectory(t=t, q=q, qd=qd, tau=tau, S=S, lam=lam, lam_hat=lam_hat, e=e,
                       status=m.status, t_fail=m.t_fail, metrics=m)

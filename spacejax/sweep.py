@@ -42,7 +42,8 @@ from .controllers import SMFTCGains, ctc, smftc
 from .faults import FaultScenario
 from .params import RobotParams, paper_robot
 from .reference import SineReference
-from .rollout import OK, STATUS_NAMES, Metrics, PlantState, initial_state, n_steps_for, simulate
+from .metrics import OK, STATUS_NAMES, SUCCESS_TOL, Metrics
+from .rollout import PlantState, initial_state, n_steps_for, simulate
 
 try:  # JAX >= 0.6 exports shard_map at the top level
     _shard_map = jax.shard_map
@@ -58,8 +59,6 @@ __all__ = [
     "SUCCESS_TOL", "main",
 ]
 
-#: success: not diverged and RMS joint error over the last window below this [rad]
-SUCCESS_TOL = 1e-2
 CONTROLLERS = ("smftc", "smftc-literal", "ctc")
 _ROBOT_FIELDS = ("m0", "m1", "m2", "J0", "J1", "J2", "l0", "l1", "l2", "a1", "a2")
 _PERCENTILES = (50, 90, 95, 99)
