@@ -33,3 +33,28 @@ __all__ += [
     "SineReference", "sine_reference", "paper_reference",
     "simulate", "initial_state", "PlantState", "Trajectory", "Metrics",
 ]
+
+from . import xla
+from .io import load_gains
+from .metrics import STATUS_NAMES, SUCCESS_TOL
+from .scenarios import ScenarioDistribution, Scenarios, sample_scenarios
+
+# spacejax.sweep and spacejax.envelope load on first use of their names: imported here,
+# ``python -m spacejax.sweep`` would find its module already loaded and run it twice
+_LAZY = {"run_sweep": "sweep", "SweepResult": "sweep", "resimulate": "sweep",
+         "make_controller": "sweep", "envelope_grid": "envelope", "EnvelopeGrid": "envelope"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ += [
+    "xla", "ScenarioDistribution", "Scenarios", "sample_scenarios", "run_sweep", "SweepResult",
+    "resimulate", "make_controller", "envelope_grid", "EnvelopeGrid", "load_gains",
+    "SUCCESS_TOL", "STATUS_NAMES",
+]

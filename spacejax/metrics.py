@@ -13,13 +13,15 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Metrics", "OK", "NONFINITE", "BOUND", "STATUS_NAMES", "SUCCESS_TOL", "Accumulator",
+__all__ = ["Metrics", "OK", "NONFINITE", "BOUND", "STATUS_NAMES", "SUCCESS_TOL", "SUMMARY_KEYS", "Accumulator",
            "init", "update", "finalize"]
 
 OK, NONFINITE, BOUND = 0, 1, 2
 STATUS_NAMES = {OK: "ok", NONFINITE: "non-finite", BOUND: "bound exceeded"}
 #: success: not diverged and RMS joint error over the last window below this [rad]
 SUCCESS_TOL = 1e-2
+#: scalar keys (max over the two joints) that sweep summaries, worst cases and figures use
+SUMMARY_KEYS = ("rms_error_post", "max_tau", "lam_error_last")
 
 
 class Metrics(NamedTuple):

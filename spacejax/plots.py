@@ -34,6 +34,7 @@ from matplotlib.transforms import blended_transform_factory
 __all__ = [
     "plot_tracking", "plot_sliding", "plot_fault_estimate", "plot_torque", "plot_trajectory",
     "plot_histograms", "plot_heatmap", "plot_loss_curve", "save_figure", "fault_onsets",
+    "figure_histograms", "figure_envelope", "figure_worst",
 ]
 
 JOINT_NAMES = ("joint 1", "joint 2")
@@ -621,6 +622,62 @@ def plot_loss_curve(history, *, ax=None, log=None, best=True, xlabel="iteration"
 
 
 # --------------------------------------------------------------------------- saving
+
+
+# ------------------------------------------------------------------ sweep figures
+
+_HIST_LABELS = {"rms_error_post": "post-fault RMS error, worse joint [rad]",
+                "max_tau": "max |\u03c4|, worse joint [N m]",
+                "lam_error_last": "|\u03bb\u0302 - \u03bb|, last window, worse joint [-]"}
+
+
+def figure_histograms(result):
+    """Histograms of post-fault RMS error, max torque and lam_hat error of a
+    :class:`~spacejax.sweep.SweepResult` (diverged scenarios are left out and counted in the
+    legends)."""
+    from .metrics import SUMMARY_KEYS
+
+    fig = Figure(figsize=(5.0 * len(SUMMARY_KEYS), 4.0), layout="constrained")
+    axes = fig.subplots(1, len(SUMMARY_KEYS), squeeze=False)[0]
+    name = result.config.get("controller", "sweep")
+    for ax, k in zip(axes, SUMMARY_KEYS):
+        v = np.where(result.diverged, np.inf, result.scalar(k))
+        fin = v[np.isfinite(v) & (v > 0)]
+        log_x = bool(fin.size) and fin.max() > 20 * fin.min()
+        plot_histograms({name: v}, ax=ax, bins=40, log_x=log_x, xlabel=_HIST_LABELS[k],
+                              ylabel="scenarios")
+    fig.suptitle(f"{name}: {len(result)} scenarios, {int(result.diverged.sum())} diverged, "
+                 f"success {100 * float(result.success.mean()):.1f} %")
+    return fig
+
+
+def figure_envelope(env, key: str = "rms_error_last"):
+    """One heatmap per controller of ``key`` over an :class:`~spacejax.envelope.EnvelopeGrid`;
+    failed cells marked x."""
+    from .metrics import SUCCESS_TOL
+
+    names = list(env.results)
+    fig = Figure(figsize=(5.2 * len(names), 4.8), layout="constrained")
+    axes = fig.subplots(1, len(names), squeeze=False)[0]
+    for ax, name in zip(axes, names):
+        Z = env.grid(name, key)
+        S = env.grid(name, "success")
+        plot_heatmap(env.x, env.y, Z, ax=ax, log=True, vmin=1e-5, vmax=1.0,
+                           xlabel=env.x_name, ylabel=env.y_name,
+                           zlabel=f"{key} [rad] (worse joint)",
+                           title=f"{name}: success {100 * S.mean():.0f} % (x: failed)")
+        iy, ix = np.nonzero(~S)
+        ax.plot(env.x[ix], env.y[iy], "x", color="r", ms=6, ls="none")
+    what = (f"both joints fail at t = {tuple(env.info['t_fault'])} s" if "t_fault" in env.info
+            else f"joint {env.info.get('joint')} fails")
+    fig.suptitle(f"fault-tolerance envelope ({what}, ramp {env.info.get('ramp', 0.0):g} s); "
+                 f"success: no divergence and last-window RMS < {SUCCESS_TOL:g} rad")
+    return fig
+
+
+def figure_worst(traj, scenario: dict, title: str):
+    """Full trajectory of one (worst-case) scenario."""
+    return plot_trajectory(traj, fault=scenario["fault"], title=title)
 
 
 def save_figure(fig, path, *, dpi=150, close=True) -> Path:

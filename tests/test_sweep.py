@@ -378,3 +378,72 @@ def test_cli_module_entry_point(tmp_path):
                         str(tmp_path / "o")], cwd=ROOT, capture_output=True, text=True,
                        timeout=120)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+# ---------------------------------------------------------------- per-scenario initial state
+
+_INITIAL_STATE = textwrap.dedent("""
+    import sys, jax, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    import spacejax as sj
+    dist = sj.ScenarioDistribution(onset_min=0.2, onset_max=1.5, lam_hat0_min=0.4,
+                                   lam_hat0_max=1.6, v0_max=0.2)
+    sc = sj.sample_scenarios(5, 4, dist)
+    r = sj.run_sweep(sc, "smftc", t_final=2.0, dt=4e-3, chunk_size=4)
+    for i in range(len(sc)):
+        ctrl = sj.smftc(lam_hat0=sc.lam_hat0[i], v0=sc.v0[i])
+        m = sj.simulate(controller=ctrl, t_final=2.0, dt=4e-3, model=sj.paper_robot(),
+                        metrics_only=True, **sc.get(i))
+        for name, a, b in zip(sj.Metrics._fields, m, r.metrics):
+            assert np.array_equal(np.asarray(a), np.asarray(b)[i], equal_nan=True), (i, name)
+    print("same bits")
+""")
+
+
+@pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"),
+                    reason="FMA-free code generation (--xla_cpu_max_isa=AVX) is x86 only")
+def test_per_scenario_initial_state_is_simulate_with_that_controller():
+    """Scenarios.lam_hat0 / v0 give, bit for bit, simulate(..., smftc(lam_hat0=..., v0=...))
+    of that scenario (FMA-free code, so that batch shape cannot change the rounding)."""
+    env = {**os.environ, "XLA_FLAGS": sj.xla.REPRODUCIBLE_FLAG, "JAX_PLATFORMS": "cpu"}
+    p = subprocess.run([sys.executable, "-c", _INITIAL_STATE], env=env, cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "same bits" in p.stdout
+
+
+def test_initial_state_sampling_keeps_the_other_draws():
+    base = sw.sample_scenarios(11, 5)
+    dist = sw.ScenarioDistribution(lam_hat0_min=0.5, lam_hat0_max=0.8, v0_max=0.3)
+    with_init = sw.sample_scenarios(11, 5, dist)
+    assert base.lam_hat0 is None and base.v0 is None
+    for a, b in zip(jax.tree_util.tree_leaves(base), jax.tree_util.tree_leaves(
+            dataclasses.replace(with_init, lam_hat0=None, v0=None))):
+        np.testing.assert_array_equal(a, b)
+    assert with_init.lam_hat0.shape == (5, 2) and with_init.v0.shape == (5, 2)
+    assert ((with_init.lam_hat0 >= 0.5) & (with_init.lam_hat0 <= 0.8)).all()
+    assert (np.abs(with_init.v0) <= 0.3).all()
+    cols = with_init.columns()
+    assert {"lam_hat0_1", "lam_hat0_2", "v0_1", "v0_2"} <= set(cols)
+    assert "lam_hat0_1" not in base.columns()
+    # CTC ignores them
+    ctc = sj.ctc()
+    assert sj.with_initial_state(ctc, lam_hat0=with_init.lam_hat0[0]) is ctc
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(lam_hat0_min=0.5), "lam_hat0_max"),
+    (dict(lam_hat0_min=0.0, lam_hat0_max=1.0), "lam_hat0_min = 0.0 is invalid"),
+    (dict(lam_hat0_min=1.2, lam_hat0_max=1.0), "lam_hat0_min = 1.2 is invalid: must be <="),
+    (dict(v0_max=-1.0), "v0_max = -1.0 is invalid"),
+    (dict(v0_max=float("inf")), "v0_max = inf is invalid"),
+])
+def test_initial_state_distribution_is_validated(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        sw.ScenarioDistribution(**kw)
+
+
+def test_cli_lam_hat0_flag_is_validated(tmp_path, capsys):
+    rc = sw.main(["--lam-hat0", "1.0", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--lam-hat0" in err[0]

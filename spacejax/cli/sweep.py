@@ -1,0 +1,283 @@
+"""``python -m spacejax.sweep``: a Monte-Carlo fault sweep of a controller; writes
+scenarios.csv, summary.json, figures and, optionally, worst-case trajectories and an
+envelope to --out. See docs/sweeps.md."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import re
+import sys
+import time
+
+import numpy as np
+
+from .. import xla
+from ..io import gains_dict, load_gains, write_json, write_npz
+from ..metrics import STATUS_NAMES, SUMMARY_KEYS, Metrics
+from ..rollout import n_steps_for
+from ..scenarios import ScenarioDistribution
+from ..sweep import CONTROLLERS, REPRODUCIBLE_XLA_FLAG, SweepResult, make_controller
+from .common import Parser, error_line, run_main
+
+PROG = "python -m spacejax.sweep"
+
+
+DIST_FLAGS = {"p_fail": "--p-fail", "p_joint1": "--p-joint1", "onset_min": "--onset-min",
+               "onset_max": "--onset-max", "lam_min": "--lam-min", "lam_max": "--lam-max",
+               "p_ramp": "--p-ramp", "ramp_min": "--ramp-min", "ramp_max": "--ramp-max",
+               "dq0_max": "--dq0", "dqd0_max": "--dqd0", "amp_min": "--amp-min",
+               "amp_max": "--amp-max", "omega_min": "--omega-min", "omega_max": "--omega-max",
+               "m_rel": "--payload", "J_rel": "--payload", "lam_hat0_min": "--lam-hat0",
+               "lam_hat0_max": "--lam-hat0", "v0_max": "--v0"}
+
+
+def _parser():
+    p = Parser(prog=PROG,
+                description="Monte-Carlo fault sweep of a controller: scenarios.csv, "
+                            "summary.json and figures in --out.")
+    p.add_argument("--n", type=int, default=1000, help="number of scenarios (default 1000)")
+    p.add_argument("--controller", default="smftc", choices=CONTROLLERS)
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--force", action="store_true", help="write into a non-empty --out")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--chunk-size", type=int, default=256)
+    p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
+    p.add_argument("--t-final", type=float, default=30.0, help="horizon [s]")
+    p.add_argument("--dt", type=float, default=1e-3, help="step [s]")
+    p.add_argument("--gains", help="JSON file with SMFTCGains fields (top level or under "
+                                   "\"gains\"), e.g. written by a tuner")
+    p.add_argument("--worst", type=int, default=5, help="worst cases to re-simulate (default 5)")
+    p.add_argument("--worst-key", default="rms_error_post",
+                   help="metric ranking the worst cases (default rms_error_post)")
+    p.add_argument("--grid", action="store_true",
+                   help="also compute the (lam1, lam2) envelope of smftc, smftc-literal, ctc")
+    p.add_argument("--grid-size", type=int, default=10, help="grid cells per axis (default 10)")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--cpu-devices", type=int, default=None,
+                   help="host devices to shard each chunk over on CPU (default: the number "
+                        "of cores this process may use; 1 turns sharding off)")
+    p.add_argument("--allow-fma", action="store_true",
+                   help=f"do not add {REPRODUCIBLE_XLA_FLAG} to XLA_FLAGS (1.4-1.6x faster on "
+                        f"CPU, but results then change in the last bits, amplified by the "
+                        f"sliding mode, with chunking and device count)")
+    d = ScenarioDistribution()
+    g = p.add_argument_group("scenario distribution")
+    g.add_argument("--p-fail", help=f"P(0, 1, 2 joints fail), e.g. 0.1,0.4,0.5 (default "
+                                    f"{','.join(str(float(v)) for v in d.p_fail)})")
+    for field, flag in DIST_FLAGS.items():
+        if field in ("p_fail", "m_rel", "J_rel", "lam_hat0_min", "lam_hat0_max", "v0_max"):
+            continue
+        g.add_argument(flag, dest=field, type=float, default=None,
+                       help=f"ScenarioDistribution.{field} "
+                            f"(default {float(getattr(d, field)):.4g})")
+    g.add_argument("--payload", type=float, default=None,
+                   help="relative +- uncertainty of m2 and J2 (default 0.2)")
+    g.add_argument("--lam-hat0", metavar="LO,HI", default=None,
+                   help="sample SMFTC's initial estimate lam_hat0 ~ U[LO, HI] per joint and "
+                        "scenario (default: the controller's (1.5, 1.5) for all)")
+    g.add_argument("--v0", dest="v0_max", metavar="MAX", type=float, default=None,
+                   help="sample SMFTC's initial v0 ~ U[-MAX, MAX] per joint and scenario "
+                        "(default: the controller's (0.1, 0.1) for all)")
+    return p
+
+
+def _distribution(a) -> ScenarioDistribution:
+    kw = {}
+    for f in dataclasses.fields(ScenarioDistribution):
+        v = getattr(a, f.name, None)
+        if v is not None and f.name != "p_fail":
+            kw[f.name] = v
+    if a.lam_hat0 is not None:
+        try:
+            lo, hi = (float(s) for s in a.lam_hat0.split(","))
+        except ValueError:
+            raise ValueError(f"--lam-hat0 {a.lam_hat0!r} is invalid: must be two numbers "
+                             f"LO,HI") from None
+        kw["lam_hat0_min"], kw["lam_hat0_max"] = lo, hi
+    if a.p_fail is not None:
+        try:
+            kw["p_fail"] = tuple(float(s) for s in a.p_fail.split(","))
+        except ValueError:
+            raise ValueError(f"--p-fail {a.p_fail!r} is invalid: must be three numbers "
+                             f"p0,p1,p2") from None
+        if len(kw["p_fail"]) != 3:
+            raise ValueError(f"--p-fail {a.p_fail!r} is invalid: must be three numbers p0,p1,p2")
+    if a.payload is not None:
+        d = ScenarioDistribution()
+        m, J = np.array(d.m_rel), np.array(d.J_rel)
+        m[2] = J[2] = a.payload
+        kw["m_rel"], kw["J_rel"] = tuple(m), tuple(J)
+    return ScenarioDistribution(**kw)
+
+
+def _print_summary(res: SweepResult, worst, key, out=None):
+    out = sys.stdout if out is None else out
+    s = res.summary()
+    t = res.timing
+    print(f"{res.config['controller']}: {s['n']} scenarios, success {s['n_success']}/{s['n']} "
+          f"({100 * s['success_rate']:.1f} %), status {s['status_counts']}", file=out)
+    for k in SUMMARY_KEYS:
+        st = s[k]
+        if st["n"]:
+            print(f"  {k:16s} p50 {st['p50']:.3g}  p90 {st['p90']:.3g}  p95 {st['p95']:.3g}  "
+                  f"p99 {st['p99']:.3g}  max {st['max']:.3g}  (n = {st['n']}, "
+                  f"{st['n_nonfinite']} non-finite excluded)", file=out)
+    print(f"  {t['scenarios_per_s']:.1f} scenarios/s, {t['scenario_steps_per_s']:.3g} "
+          f"scenario-steps/s on {res.config['n_devices']} device(s) ({res.config['dtype']}); "
+          f"compile {t['compile_s']:.1f} s, run {t['run_s']:.1f} s", file=out)
+    if len(worst):
+        v = res.scalar(key)
+        print(f"worst {len(worst)} by {key} (worse joint):", file=out)
+        for i, r in zip(worst, res.to_rows(worst)):
+            print(f"  #{r['index']}: {key} {v[i]:.3g}  status {r['status_name']}"
+                  + (f" at {r['t_fail']:.2f} s" if math.isfinite(r["t_fail"]) else "")
+                  + f"  lam ({r['lam_1']:.2f}, {r['lam_2']:.2f})  "
+                  f"t_fault ({r['t_fault_1']:.1f}, {r['t_fault_2']:.1f})  ramp ({r['ramp_1']:.1f}, "
+                  f"{r['ramp_2']:.1f})  m2 {r['m2']:.2f}  J2 {r['J2']:.2f}", file=out)
+
+
+def _check_args(a):
+    """Validate the options; (distribution, gains or None, controller) or ValueError."""
+    for name, v, lo in (("--n", a.n, 1), ("--chunk-size", a.chunk_size, 1), ("--worst", a.worst, 0),
+                        ("--grid-size", a.grid_size, 1)):
+        if v < lo:
+            raise ValueError(f"{name} {v} is invalid: must be >= {lo}")
+    if a.cpu_devices is not None and a.cpu_devices < 1:
+        raise ValueError(f"--cpu-devices {a.cpu_devices} is invalid: must be >= 1")
+    if a.worst_key not in Metrics._fields:
+        raise ValueError(f"--worst-key {a.worst_key!r} is invalid: must be one of "
+                         f"{', '.join(Metrics._fields)}")
+    try:
+        n_steps_for(a.t_final, a.dt)
+    except ValueError as e:
+        raise ValueError(str(e).replace("t_final =", "--t-final").replace("dt =", "--dt")) from None
+    try:
+        dist = _distribution(a)
+    except ValueError as e:  # name the option, keep the field and rule
+        msg = str(e)
+        for field, flag in DIST_FLAGS.items():
+            msg = re.sub(rf"\bScenarioDistribution\.{field}\b",
+                         f"{flag} (ScenarioDistribution.{field})", msg, count=1)
+        raise ValueError(msg) from None
+    gains = load_gains(a.gains) if a.gains is not None else None
+    if gains is not None and a.controller == "ctc":
+        raise ValueError("--gains applies only to --controller smftc or smftc-literal")
+    if os.path.exists(a.out) and not os.path.isdir(a.out):
+        raise ValueError(f"--out {a.out}: exists and is not a directory")
+    if os.path.isdir(a.out) and os.listdir(a.out) and not a.force:
+        raise ValueError(f"--out {a.out}: directory exists and is not empty (use --force)")
+    return dist, gains, make_controller(a.controller, gains)
+
+
+def _worst_cases(a, res, controller, worst):
+    """Re-simulate the worst scenarios: (summary entries, figure or None); writes the npz."""
+    from ..plots import figure_worst
+    from ..sweep import resimulate
+
+    worst_rows = res.to_rows(worst)
+    n_steps = n_steps_for(a.t_final, a.dt)
+    dec = max(d for d in range(1, 21) if n_steps % d == 0)
+    trajs = resimulate(res.scenarios, worst, controller, t_final=a.t_final, dt=a.dt,
+                       decimate=dec, dtype=a.dtype)
+    npz, info = {}, []
+    for rank, (i, r, tr) in enumerate(zip(worst, worst_rows, trajs)):
+        for f in ("t", "q", "qd", "tau", "S", "lam", "lam_hat", "e"):
+            npz[f"{rank}_{f}"] = np.asarray(getattr(tr, f))
+        npz[f"{rank}_index"] = np.asarray(r["index"])
+        info.append({"rank": rank, "position": int(i), **r,
+                     "resim_status": STATUS_NAMES[int(tr.status)],
+                     "resim_t_fail": float(tr.t_fail)})
+    write_npz(os.path.join(a.out, "worst_trajectories.npz"), npz)
+    r0 = worst_rows[0]
+    title = (f"worst by {a.worst_key}: scenario #{r0['index']} ({r0['status_name']}), "
+             f"lam ({r0['lam_1']:.2f}, {r0['lam_2']:.2f}), t_fault ({r0['t_fault_1']:.1f}, "
+             f"{r0['t_fault_2']:.1f}) s, ramp ({r0['ramp_1']:.1f}, {r0['ramp_2']:.1f}) s, "
+             f"m2 {r0['m2']:.2f} kg")
+    return info, figure_worst(trajs[0], res.scenarios.get(int(worst[0])), title)
+
+
+def _envelope(a, gains):
+    """The (lam1, lam2) envelope of all controllers: (summary entry, figure); writes the npz."""
+    from ..envelope import envelope_grid
+    from ..plots import figure_envelope
+
+    lam_axis = np.linspace(0.1, 1.0, a.grid_size)
+    t1, t2 = min(10.0, a.t_final / 3), min(15.0, a.t_final / 2)
+    env = envelope_grid("lam", lam_axis, lam_axis, t_fault=(t1, t2), gains=gains,
+                        t_final=a.t_final, dt=a.dt, chunk_size=a.chunk_size,
+                        progress=not a.quiet, dtype=a.dtype)
+    write_npz(os.path.join(a.out, "envelope.npz"),
+              dict(x=env.x, y=env.y, **{f"{n}_success": env.grid(n) for n in env.results},
+                   **{f"{n}_rms_error_last": env.grid(n, "rms_error_last") for n in env.results}))
+    return env.to_dict(), figure_envelope(env)
+
+
+def main(argv=None) -> int:
+    """CLI entry point; returns the exit status (2 for bad options, one line on stderr)."""
+    try:
+        a = _parser().parse_args(argv)
+        dist, gains, controller = _check_args(a)
+    except ValueError as e:  # UsageError included
+        print(error_line(PROG, e), file=sys.stderr)
+        return 2
+    except SystemExit as e:  # --help
+        return int(e.code or 0)
+    # before JAX starts: one function per rollout loop, FMA-free code, one device per core
+    notes = xla.configure(small_loops=True, reproducible=not a.allow_fma,
+                          cpu_devices=a.cpu_devices or xla.cpu_count())
+    return _run(a, dist, gains, controller, notes)
+
+
+def _run(a, dist, gains, controller, notes) -> int:
+    import jax
+
+    from ..plots import figure_histograms, save_figure
+    from ..scenarios import sample_scenarios
+    from ..sweep import run_sweep
+
+    jax.config.update("jax_enable_x64", True)  # sample in float64; the rollout uses --dtype
+    if float(dist.onset_max) >= a.t_final:
+        print(f"{PROG}: note: fault onsets up to {float(dist.onset_max):g} s reach past "
+              f"--t-final {a.t_final:g} s; those faults never start", file=sys.stderr)
+    out = a.out
+    os.makedirs(out, exist_ok=True)
+    t0 = time.perf_counter()
+    scenarios = sample_scenarios(a.seed, a.n, dist)
+    res = run_sweep(scenarios, controller, t_final=a.t_final, dt=a.dt, chunk_size=a.chunk_size,
+                    progress=not a.quiet, dtype=a.dtype)
+    res.write_csv(os.path.join(out, "scenarios.csv"))
+    figures = {"histograms": "histograms.png"}
+    save_figure(figure_histograms(res), os.path.join(out, "histograms.png"))
+    worst = res.worst(a.worst, a.worst_key)
+    worst_info = []
+    if len(worst):
+        worst_info, fig = _worst_cases(a, res, controller, worst)
+        save_figure(fig, os.path.join(out, "worst.png"))
+        figures["worst"] = "worst.png"
+    grid = None
+    if a.grid:
+        grid, fig = _envelope(a, gains)
+        save_figure(fig, os.path.join(out, "envelope.png"))
+        figures["envelope"] = "envelope.png"
+    config = {**res.config, "n": a.n, "seed": a.seed,
+              "cpu_codegen": "fma allowed" if a.allow_fma else notes["reproducible"],
+              "cpu_devices": notes["cpu_devices"], "xla_small_loop_kernels": notes["small_loops"],
+              "xla_flags": os.environ.get("XLA_FLAGS", ""),
+              "gains": gains_dict(controller.gains) if hasattr(controller, "gains") else None,
+              "distribution": dist.to_dict()}
+    summary = {"config": config, "summary": res.summary(),
+               "timing": {**res.timing, "wall_s": time.perf_counter() - t0},
+               "worst": {"key": a.worst_key, "cases": worst_info}, "figures": figures}
+    if grid is not None:
+        summary["envelope"] = grid
+    write_json(os.path.join(out, "summary.json"), summary)
+    _print_summary(res, worst, a.worst_key)
+    print(f"wrote {out}/scenarios.csv, summary.json, " + ", ".join(figures.values())
+          + (", worst_trajectories.npz" if len(worst) else "") + (", envelope.npz" if grid else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_main(PROG, main))

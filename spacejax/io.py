@@ -1,0 +1,137 @@
+"""Files: the one JSON convention, atomic writers and SMFTC gains files.
+
+JSON convention (:func:`to_jsonable`): numpy scalars and arrays become numbers and lists,
+tuples become lists, and the non-finite floats, which JSON has no literal for, become the
+strings ``"inf"``, ``"-inf"`` and ``"nan"`` (so that "never" (inf) and "not applicable"
+(nan) stay apart); :func:`from_jsonable` turns those strings back into floats. Files are
+strict JSON (``allow_nan=False``).
+
+Writers replace their target atomically (a temporary file in the same directory, then
+``os.replace``): a reader never sees half a file, and an interrupted run leaves the old one.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import tempfile
+
+import numpy as np
+
+from .controllers import SMFTCGains
+
+__all__ = ["to_jsonable", "from_jsonable", "write_json", "write_csv", "write_npz",
+           "atomic_write", "load_gains", "gains_dict"]
+
+_NONFINITE = {"inf": math.inf, "-inf": -math.inf, "nan": math.nan}
+
+
+def to_jsonable(x):
+    """A copy of ``x`` that ``json.dump(..., allow_nan=False)`` accepts (see module doc)."""
+    if isinstance(x, dict):
+        return {str(k): to_jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return to_jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return to_jsonable(x.item())
+    if isinstance(x, float) and not math.isfinite(x):
+        return "nan" if math.isnan(x) else ("inf" if x > 0 else "-inf")
+    return x
+
+
+def from_jsonable(x):
+    """Inverse of :func:`to_jsonable` for the non-finite floats."""
+    if isinstance(x, dict):
+        return {k: from_jsonable(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [from_jsonable(v) for v in x]
+    if isinstance(x, str) and x in _NONFINITE:
+        return _NONFINITE[x]
+    return x
+
+
+def atomic_write(path, write, *, suffix: str = "") -> None:
+    """Call ``write(tmp_path)`` on a temporary file next to ``path``, then move it onto
+    ``path`` (``suffix``: the temporary name's ending, e.g. ".npz" for numpy)."""
+    path = os.fspath(path)
+    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp" + suffix,
+                               dir=os.path.dirname(path) or ".")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def write_json(path, obj, *, indent: int = 2) -> None:
+    """``obj`` as strict JSON (:func:`to_jsonable`), written atomically."""
+    text = json.dumps(to_jsonable(obj), indent=indent, allow_nan=False) + "\n"
+
+    def write(tmp):
+        with open(tmp, "w") as fh:
+            fh.write(text)
+
+    atomic_write(path, write)
+
+
+def write_csv(path, rows: list[dict]) -> None:
+    """Rows of dicts as CSV with a header (floats with full precision: repr, so inf is
+    'inf'), written atomically."""
+
+    def write(tmp):
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else [])
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
+
+    atomic_write(path, write)
+
+
+def write_npz(path, arrays: dict, *, compressed: bool = True) -> None:
+    """A dict of arrays as .npz, written atomically."""
+    save = np.savez_compressed if compressed else np.savez
+    atomic_write(path, lambda tmp: save(tmp, **arrays), suffix=".npz")
+
+
+def gains_dict(gains: SMFTCGains) -> dict:
+    """The SMFTCGains fields as plain floats (the "gains" object of a gains file)."""
+    return {f.name: float(np.asarray(getattr(gains, f.name)))
+            for f in dataclasses.fields(SMFTCGains)}
+
+
+def load_gains(path) -> SMFTCGains:
+    """SMFTCGains from a JSON file: the fields at the top level or under a "gains" key
+    (other keys, e.g. a tuner's loss history, are ignored)."""
+    try:
+        with open(path) as fh:
+            data = json.load(fh)
+    except OSError as e:
+        raise ValueError(f"gains file {path!s}: cannot read ({e.strerror})") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"gains file {path!s}: not valid JSON ({e.msg} at line "
+                         f"{e.lineno})") from None
+    if isinstance(data, dict) and isinstance(data.get("gains"), dict):
+        data = data["gains"]
+    names = [f.name for f in dataclasses.fields(SMFTCGains)]
+    if not isinstance(data, dict):
+        raise ValueError(f"gains file {path!s}: must hold a JSON object with {', '.join(names)}")
+    missing = [n for n in names if n not in data]
+    if missing:
+        raise ValueError(f"gains file {path!s}: missing {', '.join(missing)} (expected the "
+                         f"SMFTCGains fields at the top level or under \"gains\")")
+    vals = {}
+    for n in names:
+        v = data[n]
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"gains file {path!s}: {n} = {v!r} is invalid: must be a number")
+        vals[n] = float(v)
+    return SMFTCGains(**vals)
