@@ -261,7 +261,7 @@ def task_compile(p):
         b2, s2 = cm.sample(p["seed"] + 1, n)
         ctrl = cm.make_controller("smftc")
         eng = lambda b, s: cm.Engine(b, s, ctrl, t_final=T, dt=dt, dtype="float64", devices=1, kind=kind)()
-        uses_sweep = cm.have_sweep() and kind != "vmap"
+        uses_sweep = kind != "vmap"
         name = f"metrics-only chunk ({'run_sweep' if uses_sweep else 'jit(vmap(simulate))'}, batch {n})"
         first, second = (lambda: eng(b1, s1)), (lambda: eng(b2, s2))
     elif entry == "value_and_grad":
@@ -290,37 +290,16 @@ def task_compile(p):
     return {"row": row, "t_final": T, "dt": dt, **_device_info(jax)}
 
 
-#: functions of the tuning package that, if present, compare CMA-ES with gradient descent;
-#: called with the keyword arguments in the task's "kwargs" that they accept.
-TUNING_COMPARISONS = ("compare_methods", "compare_tuners", "compare", "cmaes_vs_gd")
-
-
 def task_tuning(p):
-    """CMA-ES vs gradient descent from the tuning package, if it offers a comparison."""
-    import importlib
-    import inspect
+    """CMA-ES vs gradient descent: ``tuning.compare_methods`` with the task's "kwargs"."""
+    import tuning
 
     _setup()
-    try:
-        tuning = importlib.import_module("tuning")
-    except ImportError as e:
-        return {"available": False, "reason": f"no tuning package ({e})"}
-    for name in TUNING_COMPARISONS:
-        fn = getattr(tuning, name, None)
-        if callable(fn):
-            try:
-                params = inspect.signature(fn).parameters
-                kw = {k: v for k, v in p.get("kwargs", {}).items() if k in params
-                      or any(q.kind == q.VAR_KEYWORD for q in params.values())}
-            except (TypeError, ValueError):
-                kw = {}
-            t0 = time.perf_counter()
-            res = fn(**kw)
-            return {"available": True, "function": f"tuning.{name}", "kwargs": kw,
-                    "wall_s": time.perf_counter() - t0, "result": _plain(res)}
-    return {"available": False,
-            "reason": "tuning exposes no comparison function (looked for "
-                      + ", ".join(f"tuning.{n}" for n in TUNING_COMPARISONS) + ")"}
+    kw = dict(p.get("kwargs", {}))
+    t0 = time.perf_counter()
+    res = tuning.compare_methods(**kw)
+    return {"available": True, "function": "tuning.compare_methods", "kwargs": kw,
+            "wall_s": time.perf_counter() - t0, "result": _plain(res)}
 
 
 def _plain(x, depth=0):

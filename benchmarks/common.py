@@ -1,7 +1,7 @@
 """JAX-side helpers shared by the benchmark runner and its worker subprocesses.
 
-Everything that touches spacejax lives here, so switching the batched engine (``run_sweep``
-when ``spacejax.sweep`` provides it, else ``jit(vmap(simulate))``) is one place.
+Everything that touches spacejax lives here: the batched engines (``spacejax.run_sweep``,
+or ``jit(vmap(simulate))``) and the conversions to the NumPy baselines.
 """
 
 from __future__ import annotations
@@ -21,16 +21,9 @@ from spacejax.controllers import CTC, SMFTC, SMFTCGains
 
 from . import baselines
 
-try:  # the sweep module is another engineer's; fall back to a local vmap when absent
-    from spacejax.sweep import run_sweep as _run_sweep, sample_scenarios as _sample_scenarios
-except ImportError:  # pragma: no cover - depends on the package state
-    _run_sweep = _sample_scenarios = None
+from spacejax.sweep import run_sweep as _run_sweep, sample_scenarios as _sample_scenarios
 
 GAIN_NAMES = tuple(f.name for f in dataclasses.fields(SMFTCGains))
-
-
-def have_sweep() -> bool:
-    return _run_sweep is not None
 
 
 def make_controller(name: str, *, sign="hard"):
@@ -61,23 +54,9 @@ class Batch:
 
 
 def sample(seed: int, n: int):
-    """(Batch, Scenarios or None): n scenarios of spacejax.sweep's default
-    ScenarioDistribution, or, without the sweep module, paper-like step faults with random
-    gains, onsets and initial offsets (and None)."""
-    if _sample_scenarios is not None:
-        sc = _sample_scenarios(seed, n)
-        return Batch(sc.robot, sc.fault, sc.reference, sc.x0), sc
-    from spacejax import initial_state, paper_reference, step_fault  # pragma: no cover
-    rng = np.random.default_rng(seed)
-    lam = rng.uniform(0.1, 0.9, (n, 2))
-    tf = rng.uniform(5.0, 20.0, (n, 2))
-    fault = step_fault(tf, lam, np.zeros((n, 2)))
-    robot = jax.tree_util.tree_map(lambda a: np.full(n, float(a)), paper_robot())
-    ref = jax.tree_util.tree_map(lambda a: np.broadcast_to(a, (n, 2)).copy(), paper_reference())
-    dq = rng.uniform(-0.1, 0.1, (n, 2))
-    x0s = [initial_state(paper_robot(), paper_reference(), dq_r=d) for d in dq]
-    x0 = type(x0s[0])(np.stack([np.asarray(x.q) for x in x0s]), np.stack([np.asarray(x.qd) for x in x0s]))
-    return Batch(robot, fault, ref, x0), None
+    """(Batch, Scenarios): n scenarios of the default ScenarioDistribution."""
+    sc = _sample_scenarios(seed, n)
+    return Batch(sc.robot, sc.fault, sc.reference, sc.x0), sc
 
 
 def scale_onsets(batch: Batch, t_final: float, nominal_horizon: float = 30.0) -> Batch:
@@ -159,14 +138,14 @@ class Engine:
 
     kind "sweep": spacejax.sweep.run_sweep (one chunk = the whole batch, sharded over the
     first ``devices`` local devices; it caches its compiled chunk); kind "vmap":
-    jax.jit(jax.vmap(simulate)) on one device. "auto": sweep when spacejax.sweep exists.
+    jax.jit(jax.vmap(simulate)) on one device. "auto": sweep.
     ``warm_up()`` makes the first call and sets ``compile_s`` (sweep: its AOT compile;
     vmap: tracing + lowering + XLA compile durations from jax.monitoring).
     """
 
     def __init__(self, batch: Batch, scenarios, controller, *, t_final, dt, dtype,
                  devices=None, kind="auto"):
-        self.kind = ("sweep" if have_sweep() else "vmap") if kind == "auto" else kind
+        self.kind = "sweep" if kind == "auto" else kind
         self.n, self.dt, self.t_final = len(batch), dt, t_final
         self.dtype = jnp.dtype(dtype)
         devs = jax.local_devices()

@@ -32,6 +32,8 @@ import sys
 import time
 from pathlib import Path
 
+from spacejax.io import from_jsonable, to_jsonable
+
 from ._worker import MARK
 
 HERE = Path(__file__).resolve().parent
@@ -650,15 +652,14 @@ def _scrub(s: str) -> str:
 
 
 def _jsonable(x):
+    """spacejax.io's JSON convention, with machine paths scrubbed from strings."""
     if isinstance(x, str):
         return _scrub(x)
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [_jsonable(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return str(x)
-    return x
+    return to_jsonable(x)
 
 
 # --------------------------------------------------------------------------------------
@@ -751,21 +752,10 @@ def configure(a) -> dict:
     return cfg
 
 
-def _unjson(x):
-    """Inverse of _jsonable for non-finite floats."""
-    if isinstance(x, dict):
-        return {k: _unjson(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_unjson(v) for v in x]
-    if x in ("inf", "-inf", "nan"):
-        return float(x)
-    return x
-
-
 def merge(paths) -> dict:
     """One result dict from several result JSON files (rows concatenated in order;
     single-valued sections from the last file that has them)."""
-    parts = [_unjson(json.loads(Path(p).read_text())) for p in paths]
+    parts = [from_jsonable(json.loads(Path(p).read_text())) for p in paths]
     res = {"profile": "+".join(dict.fromkeys(r["profile"] for r in parts)), "config": parts[0]["config"],
            "sections": [], "meta": dict(parts[0]["meta"]), "errors": [], "throughput": [],
            "gradient": [], "merged_from": [Path(p).name for p in paths]}
