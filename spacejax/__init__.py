@@ -19,7 +19,7 @@ __all__ = [
 ]
 
 from .controllers import (CTC, DEFAULT_LAM_BOUNDS, DEFAULT_LAM_HAT0, DEFAULT_V0, SMFTC,
-                          ControlInfo, Observation, RefSample, SMFTCGains, SMFTCState, ctc,
+                          ControlInfo, HardSignGradientWarning, Observation, RefSample, SMFTCGains, SMFTCState, ctc,
                           paper_gains, smftc, with_initial_state)
 from .faults import FaultScenario, fault_gains, no_fault, paper_fault, step_fault
 from .reference import SineReference, paper_reference, sine_reference
@@ -28,7 +28,7 @@ from .rollout import Metrics, PlantState, Trajectory, initial_state, simulate
 __all__ += [
     "SMFTCGains", "paper_gains", "smftc", "ctc", "SMFTC", "CTC", "SMFTCState", "Observation",
     "RefSample", "ControlInfo", "DEFAULT_V0", "DEFAULT_LAM_HAT0", "DEFAULT_LAM_BOUNDS",
-    "with_initial_state",
+    "with_initial_state", "HardSignGradientWarning",
     "FaultScenario", "step_fault", "paper_fault", "no_fault", "fault_gains",
     "SineReference", "sine_reference", "paper_reference",
     "simulate", "initial_state", "PlantState", "Trajectory", "Metrics",

@@ -16,6 +16,8 @@ public through :mod:`spacejax.controllers`.
 
 from __future__ import annotations
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -89,11 +91,37 @@ def _ste_sign_jvp(primals, tangents):
     return jnp.sign(S), sech2 * (dS - u * dw) / width
 
 
+class HardSignGradientWarning(UserWarning):
+    """A derivative was taken through the true sign (``sign="hard"``)."""
+
+
+HARD_SIGN_MESSAGE = (
+    "differentiating an SMFTC with sign='hard': the sign's derivative is zero almost "
+    "everywhere, so the gradient misses how the switching moves with the gains and "
+    "disagrees with finite differences of the true-sign metrics. Differentiate "
+    "smftc(sign='tanh', sign_width=w) (pathwise derivative of a smoothed law), or "
+    "sign='ste' (true sign forward, tanh derivative); see docs/tuning.md")
+
+
+@jax.custom_jvp
+def hard_sign(S):
+    """sgn(S); differentiating it warns once (:class:`HardSignGradientWarning`)."""
+    return jnp.sign(S)
+
+
+@hard_sign.defjvp
+def _hard_sign_jvp(primals, tangents):
+    (S,), (dS,) = primals, tangents
+    # runs while JAX traces a derivative (jvp, grad, jacfwd, jacrev), not at every step
+    warnings.warn(HARD_SIGN_MESSAGE, HardSignGradientWarning, stacklevel=2)
+    return jnp.sign(S), jnp.zeros_like(dS)
+
+
 def smooth_sign(S, kind: str, width):
     """sgn(S) (``"hard"``), a boundary-layer surrogate of half-width ``width`` (``"tanh"``,
     ``"sat"``), or ``"ste"``: the true sign with the tanh derivative for gradients."""
     if kind == "hard":
-        return jnp.sign(S)
+        return hard_sign(S)
     if kind == "ste":
         return ste_sign(S, jnp.asarray(width, S.dtype))
     if kind == "tanh":

@@ -4,6 +4,7 @@ checkpoint, resume = uninterrupted) and the shipped gains."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -17,7 +18,7 @@ import pytest
 import spacejax as sj
 from tuning import search
 from tuning.config import TuneConfig, quick_config
-from tuning.engine import TERMS, Batch, RolloutSettings, population_grads, population_metrics
+from tuning.engine import TERMS, RolloutSettings, population_grads, population_metrics
 from tuning.params import N_THETA, from_gains, to_gains
 from tuning.problem import Goals, rank_key, ratios, statistics, violation
 
@@ -113,9 +114,9 @@ T, DT = 2.0, 2e-3
 def _batch(n=4):
     from spacejax.sweep import ScenarioDistribution, sample_scenarios
 
-    sc = sample_scenarios(5, n, ScenarioDistribution(onset_min=0.5, onset_max=1.5, ramp_max=0.5))
-    rng = np.random.default_rng(0)
-    return Batch(sc.numpy(), rng.uniform(0.5, 1.5, (n, 2)), rng.uniform(-0.2, 0.2, (n, 2)))
+    return sample_scenarios(5, n, ScenarioDistribution(
+        onset_min=0.5, onset_max=1.5, ramp_max=0.5, lam_hat0_min=0.5, lam_hat0_max=1.5,
+        v0_max=0.2)).numpy()
 
 
 def test_population_metrics_equal_simulate_with_each_scenarios_initial_state():
@@ -127,7 +128,7 @@ def test_population_metrics_equal_simulate_with_each_scenarios_initial_state():
     for p in range(2):
         g = to_gains(th[p], delta)
         for i in range(len(b)):
-            one = b.scen.get(i)
+            one = b.get(i)
             m = sj.simulate(one["robot"], sj.smftc(g, lam_hat0=b.lam_hat0[i], v0=b.v0[i]),
                             one["fault"], one["reference"], x0=one["x0"], model=sj.paper_robot(), t_final=T, dt=DT,
                             metrics_only=True, dtype="float64")
@@ -136,7 +137,7 @@ def test_population_metrics_equal_simulate_with_each_scenarios_initial_state():
             # vmapped vs one-by-one code: rounding only (no divergence on 2 s)
             np.testing.assert_allclose(out[p, i], want, rtol=1e-7, atol=1e-12)
     # the initial state matters: the same scenarios with lam_hat0 = 1.5 differ
-    b2 = Batch(b.scen, np.full_like(b.lam_hat0, 1.5), b.v0)
+    b2 = dataclasses.replace(b, lam_hat0=np.full_like(b.lam_hat0, 1.5))
     assert not np.allclose(population_metrics(th, b2, delta, settings, devices=1), out)
 
 
@@ -152,7 +153,7 @@ def test_tanh_jacobian_matches_central_differences_of_the_tanh_rollout():
         g = to_gains(t, delta)
         rows = []
         for i in range(len(b)):
-            one = b.scen.get(i)
+            one = b.get(i)
             m = sj.simulate(one["robot"], sj.smftc(g, lam_hat0=b.lam_hat0[i], v0=b.v0[i],
                                                    sign="tanh", sign_width=0.05),
                             one["fault"], one["reference"], x0=one["x0"], model=sj.paper_robot(), t_final=T, dt=DT,
@@ -279,3 +280,28 @@ def test_shipped_default_gains_load_and_carry_their_held_out_table():
         assert getattr(g, k) == pytest.approx(c["alpha_over_beta"] + c["rho"][i], rel=1e-12)
     ctrl = tuning.load_controller("default")
     assert ctrl.sign == "hard" and tuple(np.asarray(ctrl.lam_bounds)) == tuple(doc["controller"]["lam_bounds"])
+
+
+# --------------------------------------------------------------------------- hard sign
+
+def test_differentiating_a_hard_sign_controller_warns_and_names_the_alternatives():
+    import warnings
+
+    def loss(k1, sign):
+        g = sj.SMFTCGains(k11=k1, k12=0.8, k21=0.1, k22=0.2, alpha=4.5, Gamma=0.1, eps=3.0)
+        m = sj.simulate(sj.paper_robot(), sj.smftc(g, sign=sign), sj.paper_fault(),
+                        t_final=0.2, dt=2e-3, metrics_only=True)
+        return m.itae[0] + m.chattering[1]
+
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        jax.grad(loss)(0.15, "hard")
+        jax.jacfwd(loss)(0.15, "hard")
+    hits = [x for x in w if issubclass(x.category, sj.HardSignGradientWarning)]
+    assert len(hits) >= 2 and "'tanh'" in str(hits[0].message) and "'ste'" in str(hits[0].message)
+    with warnings.catch_warnings(record=True) as w:  # plain simulation and smooth signs: none
+        warnings.simplefilter("always")
+        loss(0.15, "hard")
+        jax.grad(loss)(0.15, "tanh")
+        jax.grad(loss)(0.15, "ste")
+    assert not [x for x in w if issubclass(x.category, sj.HardSignGradientWarning)]

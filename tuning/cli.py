@@ -7,13 +7,13 @@ continues it).
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import json
 import math
 import os
 import sys
 import time
+
+from spacejax.cli.common import error_line
 
 PROG = "python -m tuning.optimize"
 CONFIG_FILE = "config.json"
@@ -34,21 +34,14 @@ _CONFIG_FLAGS = ("method", "budget", "population", "minibatch", "train_set", "si
                  "delta_scenarios", "v0_max")
 
 
-class UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        raise UsageError(message)
-
-
 def parser():
     from .config import TuneConfig
     from .search import METHODS
 
     d = TuneConfig()
-    p = _Parser(prog=PROG, description="Tune the SMFTC gains (k1i, k2i = alpha/beta + rho_i, "
+    from spacejax.cli.common import Parser
+
+    p = Parser(prog=PROG, description="Tune the SMFTC gains (k1i, k2i = alpha/beta + rho_i, "
                 "alpha, Gamma, eps) on the constrained goal; writes tuned_gains.json, "
                 "report.md and figures.")
     a = p.add_argument
@@ -228,33 +221,33 @@ def main(argv=None) -> int:
         config = resume_config(a) if a.resume else build_config(a)
         if a.cpu_devices is not None and a.cpu_devices < 1:
             raise ValueError(f"--cpu-devices {a.cpu_devices} is invalid: must be >= 1")
-        from spacejax.sweep import _cpu_count
+        from spacejax import xla
 
-        cores = _cpu_count()
+        cores = xla.cpu_count()
         if a.cpu_devices is not None and a.cpu_devices > cores:
             raise ValueError(f"--cpu-devices {a.cpu_devices} is invalid: this process may use "
                              f"{cores} cores (more host devices than cores only adds overhead)")
         check_out(a.out, force=a.force, resume=a.resume)
-    except (UsageError, ValueError) as e:
-        print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
+    except ValueError as e:  # spacejax.cli.common.UsageError included
+        print(error_line(PROG, e), file=sys.stderr)
         return 2
     except SystemExit as e:  # --help
         return int(e.code or 0)
     n_dev = a.cpu_devices or cores
-    from spacejax.sweep import _request_cpu_devices, _request_reproducible_cpu
-
-    # before JAX starts: FMA-free code (the result is then independent of the device count
-    # and of the batch layout) and one host device per core
-    notes = {"reproducible": _request_reproducible_cpu(),
-             "cpu_devices": _request_cpu_devices(n_dev) if n_dev > 1 else "1 device"}
+    # before JAX starts: one function per rollout loop, FMA-free code (the result is then
+    # independent of the device count and of the batch layout), one host device per core
+    notes = xla.configure(small_loops=True, reproducible=True,
+                          cpu_devices=n_dev if n_dev > 1 else None)
     return _run(a, config, notes)
 
 
 def _run(a, config, notes) -> int:
     import jax
 
+    from spacejax.io import write_json
+
     from .report import GAINS_FILE, REPORT_FILE, postprocess
-    from .tuner import CheckpointError, Tuner, write_json
+    from .tuner import CheckpointError, Tuner
 
     jax.config.update("jax_enable_x64", True)
     out = a.out
@@ -270,7 +263,7 @@ def _run(a, config, notes) -> int:
         try:
             tuner.load()
         except CheckpointError as e:
-            print(f"{PROG}: error: {e}", file=sys.stderr)
+            print(error_line(PROG, e), file=sys.stderr)
             return 2
         log(f"resuming at {tuner.ctx.spent:.0f}/{config.budget} rollouts")
     else:

@@ -3,8 +3,10 @@
 Every scenario set of a run is drawn from its own seed, derived from ``seed``:
 
 * training: ``seed``; held-out validation: ``seed + HOLDOUT_SEED_OFFSET``;
-* the delta estimate: ``seed + DELTA_SEED_OFFSET``;
-* the per-scenario controller initial states: the scenario seed + ``INIT_SEED_OFFSET``.
+* the delta estimate: ``seed + DELTA_SEED_OFFSET``.
+
+The per-scenario controller initial states are part of the scenarios
+(``ScenarioDistribution.lam_hat0_min/max``, ``v0_max``), drawn with them.
 """
 
 from __future__ import annotations
@@ -19,7 +21,6 @@ from .search import METHODS
 
 HOLDOUT_SEED_OFFSET = 10007
 DELTA_SEED_OFFSET = 20011
-INIT_SEED_OFFSET = 30011
 
 #: the training (and held-out) distribution: broader than spacejax.sweep's default, since
 #: tuned gains are judged on scenarios the tuner never saw: earlier onsets, more and longer
@@ -117,7 +118,6 @@ class TuneConfig:
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype = {self.dtype!r} is invalid: must be float32 or float64")
         Goals(**self.goals)
-        self.distribution()
         lo, hi = (tuple(self.lam_hat0_range) + (None, None))[:2]
         if not (len(tuple(self.lam_hat0_range)) == 2 and all(isinstance(x, (int, float)) for x in (lo, hi))
                 and math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
@@ -126,6 +126,7 @@ class TuneConfig:
         if isinstance(self.v0_max, bool) or not isinstance(self.v0_max, (int, float)) or \
                 not (math.isfinite(self.v0_max) and self.v0_max >= 0):
             raise ValueError(f"v0_max = {self.v0_max!r} is invalid: must be a finite number >= 0")
+        self.distribution()
         if self.delta is not None:
             from .params import check_delta
 
@@ -135,9 +136,13 @@ class TuneConfig:
         return Goals(**self.goals)
 
     def distribution(self):
-        from spacejax.sweep import ScenarioDistribution
+        """The ScenarioDistribution of the training and held-out scenarios, with the
+        controller initial state dispersed as ``lam_hat0_range`` and ``v0_max`` say."""
+        from spacejax import ScenarioDistribution
 
-        return ScenarioDistribution(**self.dist)
+        lo, hi = self.lam_hat0_range
+        return ScenarioDistribution(**{**self.dist, "lam_hat0_min": lo, "lam_hat0_max": hi,
+                                       "v0_max": self.v0_max})
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -169,4 +174,4 @@ def quick_config(**over) -> TuneConfig:
 
 
 __all__ = ["TuneConfig", "quick_config", "TRAIN_DIST", "LAM_HAT0_RANGE", "V0_MAX",
-           "HOLDOUT_SEED_OFFSET", "DELTA_SEED_OFFSET", "INIT_SEED_OFFSET"]
+           "HOLDOUT_SEED_OFFSET", "DELTA_SEED_OFFSET"]

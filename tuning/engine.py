@@ -4,8 +4,8 @@ The tuner scores a whole population (CMA-ES generation, random-search batch, or 
 gradient iterate) at once: the P x N (candidate, scenario) pairs are flattened into one
 batch axis, sharded over the local devices (``shard_map``, like ``spacejax.run_sweep``) and
 vmapped over :func:`spacejax.simulate` with ``metrics_only=True``. Every scenario carries
-its own controller initial state (lam_hat0, v0), so training covers what the user does not
-know about the estimator's start. The gains are arguments, not constants: one compilation
+its own controller initial state (lam_hat0, v0), (``Scenarios.lam_hat0``, ``Scenarios.v0``),
+so training covers what the user does not know about the estimator's start. The gains are arguments, not constants: one compilation
 serves every candidate of a run (the shape P x N is fixed per run).
 
 :func:`population_metrics` uses the true sign (what is judged); :func:`population_grads`
@@ -17,33 +17,19 @@ derivatives under the tanh sign (``jax.jacfwd`` over theta), the gradient estima
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec as P
 
 import spacejax as sj
+from spacejax.controllers import DEFAULT_LAM_HAT0, DEFAULT_V0
+from spacejax.sweep import shard_batch
 
 from .params import N_THETA, to_gains
 
 #: per-scenario metric terms returned by the engine (joints summed unless noted)
 TERMS = ("itae", "chattering", "max_tau", "lam_error", "rms_last", "diverged")
-
-
-class Batch(NamedTuple):
-    """N training scenarios with their controller initial states (numpy leaves).
-
-    scen: ``spacejax.sweep.Scenarios``; lam_hat0, v0: (N, 2).
-    """
-
-    scen: object
-    lam_hat0: np.ndarray
-    v0: np.ndarray
-
-    def __len__(self):
-        return int(np.shape(self.lam_hat0)[0])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,15 +62,6 @@ def _one(settings: RolloutSettings, sign: str, nominal):
     return run
 
 
-def _shard_map():
-    try:
-        return jax.shard_map, {"check_vma": False}
-    except AttributeError:  # pragma: no cover - older JAX
-        from jax.experimental.shard_map import shard_map
-
-        return shard_map, {"check_rep": False}
-
-
 _CACHE: dict = {}
 
 
@@ -105,23 +82,31 @@ def _compiled(settings: RolloutSettings, kind: str, n_total: int, n_dev: int):
     f = jax.vmap(one, in_axes=(0, None, 0, 0, 0, 0, 0, 0))
     devices = jax.local_devices()[:n_dev]
     if n_dev > 1:
-        smap, check = _shard_map()
         mesh = Mesh(np.array(devices), ("b",))
         b = P("b")
-        f = smap(f, mesh=mesh, in_specs=(b, P(), b, b, b, b, b, b), out_specs=b, **check)
+        f = shard_batch(f, mesh, (b, P(), b, b, b, b, b, b), b)
     fn = jax.jit(f)
     _CACHE[key] = fn
     return fn
 
 
-def _flat_args(thetas, batch: Batch, dtype):
+def initial_states(scen) -> tuple[np.ndarray, np.ndarray]:
+    """(lam_hat0, v0), each (N, 2), of a Scenarios batch (SMFTC defaults where None)."""
+    n = len(scen)
+    lam = DEFAULT_LAM_HAT0 if scen.lam_hat0 is None else scen.lam_hat0
+    v0 = DEFAULT_V0 if scen.v0 is None else scen.v0
+    return (np.broadcast_to(np.asarray(lam, float), (n, 2)),
+            np.broadcast_to(np.asarray(v0, float), (n, 2)))
+
+
+def _flat_args(thetas, scen, dtype):
     """(P*N) flattened candidate and scenario arrays: candidate-major."""
-    p, n = thetas.shape[0], len(batch)
+    p = thetas.shape[0]
     cast = lambda a: np.asarray(a).astype(dtype) if np.issubdtype(np.asarray(a).dtype, np.floating) else np.asarray(a)
-    s = batch.scen
-    sc = (s.robot, s.fault, s.reference, sj.PlantState(*s.x0), batch.lam_hat0, batch.v0)
+    s = scen.numpy()
+    sc = (s.robot, s.fault, s.reference, sj.PlantState(*s.x0), *initial_states(s))
     sc = jax.tree_util.tree_map(lambda a: cast(np.tile(a, (p,) + (1,) * (np.ndim(a) - 1))), sc)
-    th = cast(np.repeat(np.asarray(thetas, float), n, axis=0))
+    th = cast(np.repeat(np.asarray(thetas, float), len(s), axis=0))
     return th, sc
 
 
@@ -135,7 +120,7 @@ def _devices_for(n_total: int, cpu_devices: int | None) -> int:
     return n_dev
 
 
-def population_metrics(thetas, batch: Batch, delta, settings: RolloutSettings, *,
+def population_metrics(thetas, batch, delta, settings: RolloutSettings, *,
                        devices: int | None = None) -> np.ndarray:
     """True-sign terms (P, N, 6) of candidates ``thetas`` (P, 8) on ``batch``."""
     thetas = np.atleast_2d(np.asarray(thetas, float))
@@ -149,7 +134,7 @@ def population_metrics(thetas, batch: Batch, delta, settings: RolloutSettings, *
     return out.reshape(thetas.shape[0], len(batch), len(TERMS))
 
 
-def population_grads(thetas, batch: Batch, delta, settings: RolloutSettings, *,
+def population_grads(thetas, batch, delta, settings: RolloutSettings, *,
                      devices: int | None = None, sign: str = "tanh") -> tuple[np.ndarray, np.ndarray]:
     """True-sign terms (P, N, 6) and the Jacobians (P, N, 6, 8) of the terms of the rollout
     with ``sign`` ("tanh" by default; "ste" for the straight-through sign)."""
@@ -164,4 +149,5 @@ def population_grads(thetas, batch: Batch, delta, settings: RolloutSettings, *,
             np.asarray(jac, float).reshape(p, n, len(TERMS), N_THETA))
 
 
-__all__ = ["TERMS", "Batch", "RolloutSettings", "population_metrics", "population_grads"]
+__all__ = ["TERMS", "RolloutSettings", "initial_states", "population_metrics",
+           "population_grads"]

@@ -40,9 +40,7 @@ def load_document(name_or_path) -> dict:
 def load_gains(name_or_path) -> sj.SMFTCGains:
     """SMFTCGains of a shipped name ("default") or of a gains file (fields under "gains" or
     at the top level)."""
-    from spacejax.sweep import load_gains as _load
-
-    return _load(gains_path(name_or_path))
+    return sj.load_gains(gains_path(name_or_path))
 
 
 def load_controller(name_or_path, *, sign="hard", **kw) -> sj.SMFTC:

@@ -41,7 +41,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import spacejax as sj
-from spacejax._pytree import pytree_dataclass
 
 from .params import N_THETA, to_gains
 
@@ -172,7 +171,9 @@ def _step_ste_jvp(dt, primals, tangents):
     return out, tan
 
 
-@pytree_dataclass
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["hard", "smooth"],
+                   meta_fields=[])
+@dataclasses.dataclass(frozen=True)
 class StepSTESMFTC:
     """Straight-through at the level of the whole controller step: the true-sign step
     (``hard``) forward, the derivative of the tanh step (``smooth``, same gains) at the same
@@ -286,13 +287,13 @@ def batch_fn(spec: RolloutSpec, mode: str, *, chunk: int | None, tau_limit, nomi
         # several local devices (e.g. one host device per core, as the tuning CLI asks for):
         # each takes an equal share of the batch, like spacejax.sweep.run_sweep; a batch the
         # device count does not divide runs unsharded
-        from spacejax.sweep import _SHARD_MAP_CHECK, _shard_map
+        from spacejax.sweep import shard_batch
         from jax.sharding import Mesh, PartitionSpec as P
 
         mesh = Mesh(np.array(devices), ("batch",))
         rep = P()
-        sharded = jax.jit(_shard_map(run, mesh=mesh, in_specs=(rep, P("batch"), rep, rep, rep, rep),
-                                     out_specs=P("batch"), **_SHARD_MAP_CHECK))
+        sharded = jax.jit(shard_batch(run, mesh, (rep, P("batch"), rep, rep, rep, rep),
+                                      P("batch")))
 
         def fn(theta, scen, *rest):
             n = jax.tree_util.tree_leaves(scen)[0].shape[0]

@@ -64,7 +64,7 @@ def validate(theta, delta, config, *, batch=None, devices=None, with_ctc=True, l
     if with_ctc:
         from spacejax.sweep import run_sweep
 
-        res = run_sweep(batch.scen, sj.ctc(), t_final=c.t_final, dt=c.dt, dtype="float64")
+        res = run_sweep(batch, sj.ctc(), t_final=c.t_final, dt=c.dt, dtype="float64")
         m = res.metrics
         div = np.asarray(res.diverged, bool)
         itae = np.asarray(m.itae_post, float).sum(axis=1)
@@ -259,7 +259,7 @@ def render_report(tuner, doc, figs) -> str:
 
 def postprocess(tuner, out: str, *, log=None, devices=None, extra=None) -> dict:
     """Validation, figures, tuned_gains.json and report.md in ``out``."""
-    from .tuner import write_json
+    from spacejax.io import write_json
 
     c = tuner.config
     validation, values = (None, None)

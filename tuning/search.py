@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-from .engine import TERMS, Batch, RolloutSettings, population_grads, population_metrics
+from .engine import TERMS, RolloutSettings, population_grads, population_metrics
 from .params import N_THETA
 from .problem import Goals, SUCCESS_TOL, rank_key, ratios, statistics, tail_mean
 
@@ -42,18 +42,11 @@ METHODS = ("cmaes", "hybrid", "gradient", "random")
 _I = {t: i for i, t in enumerate(TERMS)}
 
 
-def _take(batch: Batch, idx) -> Batch:
-    import jax
-
-    return Batch(jax.tree_util.tree_map(lambda a: np.asarray(a)[idx], batch.scen),
-                 np.asarray(batch.lam_hat0)[idx], np.asarray(batch.v0)[idx])
-
-
 class Context:
     """Training data, reference statistics, settings and the budget of one search.
 
     Args:
-      train: the training :class:`~tuning.engine.Batch` (N scenarios).
+      train: the training ``spacejax.Scenarios`` (N, each with its lam_hat0 and v0).
       delta: (2,) bounds of eq. (26). theta0: (8,) start (the paper's gains).
       settings: :class:`~tuning.engine.RolloutSettings`. goals: :class:`~tuning.problem.Goals`.
       minibatch: scenarios per generation / iteration (divides N).
@@ -61,7 +54,7 @@ class Context:
         compilation serves the run). devices: host devices to shard over (None: all).
     """
 
-    def __init__(self, train: Batch, delta, theta0, settings: RolloutSettings, goals: Goals,
+    def __init__(self, train, delta, theta0, settings: RolloutSettings, goals: Goals,
                  *, minibatch: int, population: int, devices=None, log=None):
         n = len(train)
         if minibatch < 1 or n % minibatch:
@@ -70,7 +63,7 @@ class Context:
         self.train, self.delta, self.settings, self.goals = train, np.asarray(delta, float), settings, goals
         self.theta0 = np.asarray(theta0, float)
         self.minibatch, self.population, self.devices = minibatch, population, devices
-        self.parts = [_take(train, np.arange(i, i + minibatch)) for i in range(0, n, minibatch)]
+        self.parts = [train.take(np.arange(i, i + minibatch)) for i in range(0, n, minibatch)]
         self.spent = 0.0
         self.log = log or (lambda msg: None)
         ref_terms = [self.values(self.theta0[None], k, count=False)[0]

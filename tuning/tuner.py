@@ -9,8 +9,6 @@ devices, and an interrupted and resumed run ends exactly where an uninterrupted 
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import pickle
 import time
@@ -20,21 +18,18 @@ import numpy as np
 import spacejax as sj
 
 from . import search
-from .config import DELTA_SEED_OFFSET, INIT_SEED_OFFSET, TuneConfig
-from .engine import Batch, RolloutSettings
+from .config import DELTA_SEED_OFFSET, TuneConfig
+from .engine import RolloutSettings
 from .params import check_delta, from_gains
 
 
-def sample_batch(config: TuneConfig, seed: int, n: int) -> Batch:
-    """n scenarios of the config's distribution with their controller initial states."""
+def sample_batch(config: TuneConfig, seed: int, n: int):
+    """n scenarios of the config's distribution, each with its controller initial state
+    (``Scenarios.lam_hat0``, ``Scenarios.v0``): ``python -m spacejax.sweep --seed SEED
+    --lam-hat0 LO,HI --v0 V0`` with the same distribution flags draws the same ones."""
     from spacejax.sweep import sample_scenarios
 
-    scen = sample_scenarios(seed, n, config.distribution()).numpy()
-    rng = np.random.default_rng(seed + INIT_SEED_OFFSET)
-    lo, hi = config.lam_hat0_range
-    lam_hat0 = rng.uniform(lo, hi, (n, 2))
-    v0 = rng.uniform(-config.v0_max, config.v0_max, (n, 2))
-    return Batch(scen, lam_hat0, v0)
+    return sample_scenarios(seed, n, config.distribution()).numpy()
 
 
 class CheckpointError(ValueError):
@@ -167,22 +162,4 @@ class Tuner:
         return [search._record(x) for x in self.candidates]
 
 
-def write_json(path, obj):
-    """Atomic JSON (non-finite floats as strings "inf"/"nan")."""
-    def fix(x):
-        if isinstance(x, dict):
-            return {str(k): fix(v) for k, v in x.items()}
-        if isinstance(x, (list, tuple)):
-            return [fix(v) for v in x]
-        if isinstance(x, np.ndarray):
-            return fix(x.tolist())
-        if isinstance(x, np.generic):
-            return fix(x.item())
-        if isinstance(x, float) and not math.isfinite(x):
-            return str(x)
-        return x
-
-    _atomic_write(path, (json.dumps(fix(obj), indent=1) + "\n").encode())
-
-
-__all__ = ["Tuner", "sample_batch", "CheckpointError", "write_json"]
+__all__ = ["Tuner", "sample_batch", "CheckpointError"]

@@ -13,7 +13,7 @@ Controllers are pytrees (gains are leaves), so ``vmap`` over gains, ``grad`` w.r
 and batches of controllers need no special code.
 """
 
-from .._numerics import safe_sqrt_abs, smooth_sign, ste_sign
+from .._numerics import HardSignGradientWarning, safe_sqrt_abs, smooth_sign, ste_sign
 from .base import ControlInfo, Observation, RefSample
 from .computed_torque import CTC, ctc
 from .sliding_mode import (DEFAULT_LAM_BOUNDS, DEFAULT_LAM_HAT0, DEFAULT_V0, SIGNS, SMFTC,
@@ -22,4 +22,4 @@ from .sliding_mode import (DEFAULT_LAM_BOUNDS, DEFAULT_LAM_HAT0, DEFAULT_V0, SIG
 __all__ = ["SMFTC", "SMFTCGains", "SMFTCState", "smftc", "paper_gains", "with_initial_state",
            "DEFAULT_V0", "DEFAULT_LAM_HAT0", "DEFAULT_LAM_BOUNDS", "SIGNS", "CTC", "ctc",
            "Observation", "RefSample", "ControlInfo", "smooth_sign", "ste_sign",
-           "safe_sqrt_abs"]
+           "safe_sqrt_abs", "HardSignGradientWarning"]
