@@ -171,18 +171,32 @@ def test_smftc_lam_error_converges_in_dt():
 # 3. The paper's claims (Section 5)
 # ----------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("name", ["smftc_5.1", "ctc_5.1"])
-def test_case_51_both_controllers_track(name):
+# Thresholds sit ~10x from the measured values (dt = 1e-3, float64). The hard-sign SMFTC
+# values move with rounding: the spread quoted is over perturbations of q_r(0) by
+# +-1e-15 .. 1e-14 rad (6 runs each); CTC's do not move.
+@pytest.mark.parametrize("name, bound", [
+    # measured (8.0e-7, 1.22e-6) rad, spread < 1e-7 relative
+    ("smftc_5.1", 1.5e-5),
+    # measured (9.45e-6, 6.23e-6) rad
+    ("ctc_5.1", 1e-4),
+])
+def test_case_51_both_controllers_track(name, bound):
     m = _run(name).metrics
     assert int(m.status) == 0
-    assert np.all(np.asarray(m.rms_error_last) < 1e-3), m.rms_error_last
+    assert np.all(np.asarray(m.rms_error_last) < bound), m.rms_error_last
 
 
-def test_case_52_ctc_error_at_least_10x_smftc():
+def test_case_52_ctc_error_over_100x_smftc():
     sm, ct = _run("smftc_5.2").metrics, _run("ctc_5.2").metrics
     assert int(sm.status) == 0 and int(ct.status) == 0
+    # SMFTC last-5-s RMS: measured (7.0e-5, 7.2e-5) rad; with rounding (hard sign) it
+    # moves over (6.0e-5 .. 8.4e-5, 6.9e-5 .. 9.6e-5)
+    assert np.all(np.asarray(sm.rms_error_last) < 1e-3), sm.rms_error_last
+    # CTC: measured (0.122, 0.187) rad, rounding-insensitive
+    assert np.all(np.asarray(ct.rms_error_last) > 0.012), ct.rms_error_last
+    # ratio measured (1733, 2592); spread with rounding (1445 .. 2029, 1950 .. 2700)
     ratio = np.asarray(ct.rms_error_last) / np.asarray(sm.rms_error_last)
-    assert np.all(ratio >= 10.0), f"CTC / SMFTC last-5-s RMS = {ratio}"
+    assert np.all(ratio >= 150.0), f"CTC / SMFTC last-5-s RMS = {ratio}"
 
 
 def test_case_52_projected_lam_hat_tracks_true_lambda():
@@ -342,20 +356,29 @@ def test_no_recompile_for_new_values():
             ROBOT, c, fault, t_final=T_BATCH, dt=DT, decimate=10,
             x0=sj.initial_state(ROBOT, dq_r=dq))
 
+    # positive controls: the counter sees a compilation of a fresh function and of the
+    # rollout for a new static configuration (a renamed JAX event would fail here)
+    with _CompileCounter() as counter:
+        jax.jit(lambda x: 2.0 * x + 1.0)(np.arange(3.0))
+    assert counter.n >= 1, "the compile counter missed a fresh jit compilation"
+    with _CompileCounter() as counter:
+        sj.simulate(ROBOT, _tanh_smftc(), sj.paper_fault(), t_final=0.012, dt=DT,
+                    metrics_only=True)
+    assert counter.n >= 1, "the compile counter missed a rollout compilation"
+
     g2 = sj.SMFTCGains(k11=0.2, k12=0.7, k21=0.15, k22=0.25, alpha=4.0, Gamma=0.2, eps=2.5)
-    cache_size = getattr(rollout._rollout_jit, "_cache_size", None)
+    cache_size = rollout._rollout_jit._cache_size
     run_single(sj.paper_gains(), (0.5, 0.8), (0.1, 0.1), 0.05, (0.1, 2.0),
                sj.paper_fault(), None)
     run_single(g2, (0.6, 0.7), (0.0, 0.2), 0.1, (0.2, 1.5),
                sj.step_fault((0.5, 1.0), (0.4, 0.7), (0.3, 0.0)), (0.01, -0.02))
-    n0 = cache_size() if cache_size else None
+    n0 = cache_size()
     with _CompileCounter() as counter:
         tr = run_single(g2, (0.7, 0.9), (0.05, 0.0), 0.2, (0.3, 1.2),
                         sj.step_fault((1.5, 0.2), (0.6, 0.5), (0.0, 2.0)), (0.03, 0.01))
     assert int(tr.status) == 0
     assert counter.n == 0, f"{counter.n} compilations for a run with new values"
-    if cache_size:
-        assert cache_size() == n0
+    assert cache_size() == n0
 
     # batched: jit(vmap) and eager vmap, second call with a new batch of values
     ctrl = _tanh_smftc()

@@ -62,10 +62,17 @@ def test_short_run_writes_figures_and_tables(short_run):
     # case 5.1 is fault free: settling time does not apply, and every controller tracks
     assert by["5.1", "smftc_projected"]["lam_settling_time"] is None
     assert all(by["5.1", k]["status"] == "ok" for k in ("smftc_projected", "smftc_literal", "ctc"))
-    # after the joint-1 fault CTC loses accuracy, the projected SMFTC does not
+    # after the joint-1 fault CTC loses accuracy, the projected SMFTC does not. Measured on
+    # this 12 s / 4 ms run (float64): post-fault RMS CTC (0.0924, 0.149) rad, SMFTC
+    # (0.0155, 0.0199) rad, ratio (5.97, 7.50), unchanged by 1e-15 .. 1e-13 rad
+    # perturbations of q_r(0). (Issue 16 quoted 25-32 for this ratio; that does not
+    # reproduce here, so the threshold stays at 3, half the measured ratio.)
     assert by["5.2", "smftc_projected"]["status"] == "ok"
-    assert (by["5.2", "ctc"]["rms_error_post"][0]
-            > 3 * by["5.2", "smftc_projected"]["rms_error_post"][0])
+    sm_post = np.asarray(by["5.2", "smftc_projected"]["rms_error_post"])
+    ct_post = np.asarray(by["5.2", "ctc"]["rms_error_post"])
+    assert np.all(ct_post > 3 * sm_post), (ct_post, sm_post)
+    assert np.all(sm_post < 0.15), sm_post  # ~10x the measured value
+    assert np.all(ct_post > 0.009), ct_post  # ~1/10 of the measured value
     # the projection keeps lam_hat within its bounds
     lo, hi = doc["config"]["lam_bounds_projected"]
     r = by["5.2", "smftc_projected"]
