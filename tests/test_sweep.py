@@ -126,14 +126,16 @@ def test_sweep_rows_equal_one_by_one_simulate(scenarios, result):
     assert result.timing["n_compiles"] <= 1 and result.config["n_chunks"] == 2
     ctrl = sw.make_controller("smftc")
     nominal = sj.paper_robot()
-    for i in range(len(scenarios)):
-        m = sj.simulate(controller=ctrl, t_final=T, dt=DT, model=nominal, metrics_only=True,
-                        **scenarios.get(i))
-        for name, a, b in zip(sj.Metrics._fields, m, result.metrics):
-            np.testing.assert_allclose(np.asarray(b)[i], np.asarray(a), rtol=1e-10, atol=1e-12,
-                                       err_msg=f"scenario {i}, {name}")
+    singles = [sj.simulate(controller=ctrl, t_final=T, dt=DT, model=nominal, metrics_only=True,
+                           **scenarios.get(i)) for i in range(len(scenarios))]
+    # whole outputs: one row per scenario, no padding rows left from the padded last chunk
+    for name, *cols in zip(sj.Metrics._fields, result.metrics, *singles):
+        got, want = np.asarray(cols[0]), np.stack([np.asarray(c) for c in cols[1:]])
+        assert got.shape == want.shape, (name, got.shape, want.shape)
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12, err_msg=name)
     rows = result.to_rows()
-    assert len(rows) == len(scenarios)
+    assert len(rows) == len(scenarios) == len(result)
+    assert [r["index"] for r in rows] == list(range(len(scenarios)))
     assert rows[3]["index"] == 3 and rows[3]["status_name"] == "ok"
     assert rows[3]["rms_error_post_2"] == float(result.metrics.rms_error_post[3, 1])
     assert rows[3]["lam_1"] == float(scenarios.fault.lam[3, 0])
@@ -141,6 +143,10 @@ def test_sweep_rows_equal_one_by_one_simulate(scenarios, result):
 
 def test_chunk_size_does_not_change_results(scenarios, result):
     small = sw.run_sweep(scenarios, "smftc", t_final=T, dt=DT, chunk_size=1)  # 2 per device
+    # positive control for the n_compiles == 0 below: a chunk shape no other test in this
+    # process uses is compiled afresh
+    assert small.timing["n_compiles"] == 1
+    assert small.metrics.rms_error.shape == result.metrics.rms_error.shape == (6, 2)
     assert small.config["chunk_size"] == 2 * len(jax.local_devices())
     assert small.config["n_chunks"] == -(-6 // small.config["chunk_size"])
     # bit for bit, except max_momentum: it is zero up to rounding (~1e-14 kg m^2/s), and with
@@ -212,7 +218,15 @@ def test_diverging_scenarios_are_flagged_and_do_not_poison_others(scenarios, res
     _metrics_equal(r.metrics, result.metrics, [0, 3], [0, 3])
     s = r.summary()
     assert s["status_counts"] == {"ok": 2, "non-finite": 1, "bound exceeded": 1}
-    assert s["n_diverged"] == 2 and s["n_success"] <= 2
+    ok_last = np.max(np.asarray(r.metrics.rms_error_last)[[0, 3]], axis=1)
+    n_ok = int(np.sum(ok_last < r.config["success_tol"]))
+    assert s["n_diverged"] == 2 and s["n_success"] == n_ok == int(r.success.sum())
+    # on this 2 s horizon no scenario meets the 0.01 rad tolerance (measured last-window
+    # RMS 0.05-0.2 rad), so n_success is 0; with a loose tolerance exactly the two healthy
+    # scenarios succeed and the diverged ones never do
+    loose = dataclasses.replace(r, config={**r.config, "success_tol": 10.0})
+    assert loose.summary()["n_success"] == 2
+    np.testing.assert_array_equal(loose.success, [True, False, False, True])
     for k in sw.SUMMARY_KEYS:
         assert s[k]["n"] == 2 and s[k]["n_nonfinite"] == 2
         assert all(np.isfinite(s[k][f"p{p}"]) for p in (50, 90, 95, 99))
