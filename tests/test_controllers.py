@@ -37,7 +37,8 @@ def test_smftc_gains_reject_non_positive_or_non_finite(name, bad):
 def test_smftc_gains_reject_bad_element_of_batched_gain():
     with pytest.raises(ValueError, match=r"SMFTCGains\.Gamma\b"):
         sj.SMFTCGains(**{**PAPER_GAINS, "Gamma": np.array([0.1, 0.2, -0.3])})
-    sj.SMFTCGains(**{**PAPER_GAINS, "Gamma": np.array([0.1, 0.2, 0.3])})
+    g = sj.SMFTCGains(**{**PAPER_GAINS, "Gamma": np.array([0.1, 0.2, 0.3])})
+    np.testing.assert_array_equal(np.asarray(g.Gamma), [0.1, 0.2, 0.3])
 
 
 @pytest.mark.parametrize("sign", ["sgn", "Hard", "", None, "smooth"])
@@ -107,7 +108,11 @@ def test_fault_scenario_rejects_bad_fields(field, bad):
 
 
 def test_fault_scenario_accepts_edges():
-    sj.step_fault(t_fault=(0.0, 0.0), lam=(1.0, 1e-6), ramp=(0.0, 0.0))
+    f = sj.step_fault(t_fault=(0.0, 0.0), lam=(1.0, 1e-6), ramp=(0.0, 0.0))
+    np.testing.assert_array_equal(np.asarray(f.lam), [1.0, 1e-6])
+    # onset at t = 0 acts from the first sample; lam = 1 is healthy
+    # 1 - (1 - lam): exact to ~1e-16 absolute
+    np.testing.assert_allclose(np.asarray(sj.fault_gains(f, 0.0)), [1.0, 1e-6], rtol=0, atol=1e-15)
 
 
 @pytest.mark.parametrize("kw, field", [

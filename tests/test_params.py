@@ -70,7 +70,7 @@ def test_offset_boundaries_accepted(i):
     for a in (0.0, 3.0):
         r = RobotParams(**valid_kwargs(**{f"a{i}": a}))
         assert float(getattr(r, f"a{i}")) == a
-    assert np.all(np.linalg.eigvalsh(np.asarray(mass_matrix(r, jnp.zeros(3)))) > 0)
+        assert np.all(np.linalg.eigvalsh(np.asarray(mass_matrix(r, jnp.zeros(3)))) > 0), a
 
 
 @pytest.mark.parametrize("value", ["abc", 1j, [1.0, "x"], {}, object()])

@@ -222,7 +222,7 @@ def test_diverging_scenarios_are_flagged_and_do_not_poison_others(scenarios, res
     n_ok = int(np.sum(ok_last < r.config["success_tol"]))
     assert s["n_diverged"] == 2 and s["n_success"] == n_ok == int(r.success.sum())
     # on this 2 s horizon no scenario meets the 0.01 rad tolerance (measured last-window
-    # RMS 0.05-0.2 rad), so n_success is 0; with a loose tolerance exactly the two healthy
+    # RMS 0.21 and 0.10 rad for the healthy two), so n_success is 0; with a loose tolerance exactly the two healthy
     # scenarios succeed and the diverged ones never do
     loose = dataclasses.replace(r, config={**r.config, "success_tol": 10.0})
     assert loose.summary()["n_success"] == 2
