@@ -5,7 +5,7 @@ here to the other differentiable inputs of ``simulate``: the plant parameters, t
 (residual gain, ramp), the reference and the initial state. The loss uses the smooth sign
 (``sign="tanh"``) and only squared quantities (RMS, control effort), so it is smooth and
 the finite differences are meaningful. Forward mode (``jax.jacfwd``) keeps the compilation
-short; a slow test checks that reverse mode agrees (its compilation takes ~25 s).
+short (reverse mode is checked against FD in test_closed_loop's slow gain-gradient test).
 """
 
 import dataclasses
@@ -57,13 +57,6 @@ def test_rollout_gradient_matches_central_differences():
         # every input matters (a gradient that is identically zero would pass the above
         # only if the FD were zero too)
         assert abs(fd) > 1e-6, (name, fd)
-
-
-@pytest.mark.slow  # reverse-mode compilation of the rollout: ~25 s on 2 cores
-def test_reverse_mode_equals_forward_mode():
-    p = jnp.asarray(P0)
-    np.testing.assert_allclose(np.asarray(jax.jit(jax.grad(_loss))(p)),
-                               np.asarray(jax.jit(jax.jacfwd(_loss))(p)), rtol=1e-9)
 
 
 def test_forward_dynamics_gradient_wrt_robot_matches_central_differences():
