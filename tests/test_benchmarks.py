@@ -187,7 +187,8 @@ def test_smoke_gradient_compile_and_tuning_sections(tmp_path):
                "--only", "gradient,compile,tuning", "--no-figure"], timeout=3000)
     assert cp.returncode == 0, cp.stderr[-3000:]
     res = json.loads((tmp_path / "grad.json").read_text())
-    assert [e for e in res["errors"] if not e.startswith("tuning")] == [], res["errors"]
+    tuning_errors = [e for e in res["errors"] if e.startswith("tuning")]
+    assert [e for e in res["errors"] if e not in tuning_errors] == [], res["errors"]
     assert {g["mode"] for g in res["gradient"]} == {"forward", "reverse"}
     rev = [g for g in res["gradient"] if g["mode"] == "reverse"][0]
     assert rev["grad_finite"] and rev["grad_norm"] > 0 and rev["checkpoint"] == 10
@@ -201,3 +202,5 @@ def test_smoke_gradient_compile_and_tuning_sections(tmp_path):
     assert tu.get("available") is not None or tu.get("ok") is False
     if tu.get("available"):
         assert "| gradient |" in cp.stdout or "```" in cp.stdout
+    if tuning_errors:  # reported, not silently accepted (the tuning package is separate)
+        pytest.skip(f"benchmark tuning section failed: {tuning_errors}")
