@@ -204,6 +204,7 @@ def test_case_52_projected_lam_hat_tracks_true_lambda():
     last = _last(tr)
     np.testing.assert_allclose(np.asarray(tr.lam)[last], [[0.3, 0.6]] * int(last.sum()))
     dev = np.max(np.abs(np.asarray(tr.lam_hat)[last] - np.asarray(tr.lam)[last]), axis=0)
+    # measured (0.086, 0.062) (hard sign: moves with rounding)
     assert np.all(dev <= 0.15), f"max |lam_hat - lam| over the last 5 s = {dev}"
 
 
