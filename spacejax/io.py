@@ -108,9 +108,30 @@ def gains_dict(gains: SMFTCGains) -> dict:
             for f in dataclasses.fields(SMFTCGains)}
 
 
+#: gains shipped with the tuner (``tuning/shipped/NAME.json``), loadable by name
+SHIPPED_GAINS = ("default",)
+
+
+def resolve_gains(path) -> str:
+    """The file of a shipped name (``"default"``: the tuner's documented default run, in
+    the ``tuning`` package installed with spacejax) unless a file of that name exists
+    here; otherwise the path itself."""
+    if isinstance(path, str) and path in SHIPPED_GAINS and not os.path.exists(path):
+        try:
+            from importlib.resources import files
+
+            return str(files("tuning") / "shipped" / f"{path}.json")
+        except ModuleNotFoundError:
+            raise ValueError(f"gains {path!r}: the shipped gains come with the tuning "
+                             f"package, which is not installed") from None
+    return os.fspath(path)
+
+
 def load_gains(path) -> SMFTCGains:
-    """SMFTCGains from a JSON file: the fields at the top level or under a "gains" key
-    (other keys, e.g. a tuner's loss history, are ignored)."""
+    """SMFTCGains from a JSON file (the fields at the top level or under a "gains" key;
+    other keys, e.g. a tuner's history, are ignored), or from a shipped name ("default",
+    see :func:`resolve_gains`)."""
+    path = resolve_gains(path)
     try:
         with open(path) as fh:
             data = json.load(fh)

@@ -13,8 +13,10 @@
   tuning.optimize``.
 * :mod:`tuning.gainsfile`: gains files; ``load_gains("default")`` is the shipped result.
 * :mod:`tuning.compare`: equal-budget comparison of the methods over seeds.
-* :mod:`tuning.loss`, :mod:`tuning.worst_case`, :mod:`tuning.bench`: the weighted-sum loss
-  with smoothed or straight-through sign, worst-case fault search, gradient cost.
+* :mod:`tuning.gradcheck`: finite differences of the true-sign metrics against tanh and
+  straight-through gradients (``python -m tuning.gradcheck``).
+* :mod:`tuning.loss`, :mod:`tuning.worst_case`: the weighted-sum loss with a smoothed or
+  straight-through sign (used by the gradient benchmarks) and the worst-case fault search.
 
 Names are imported lazily, so ``python -m tuning.optimize`` does not import itself twice.
 See docs/tuning.md.

@@ -38,8 +38,11 @@ def _median(xs):
 
 
 def compare_methods(profile: str = "quick", *, seeds=None, methods=None, log=None,
-                    devices=None, **config_over) -> dict:
-    """Run each method on each seed with one budget; JSON-able summary (see module doc)."""
+                    devices=None, partial=None, **config_over) -> dict:
+    """Run each method on each seed with one budget; JSON-able summary (see module doc).
+
+    ``partial``: a JSON path rewritten after every run with the training results so far
+    (long comparisons keep what they did if interrupted)."""
     from .tuner import Tuner, sample_batch
     from .params import from_gains
     import spacejax as sj
@@ -69,6 +72,13 @@ def compare_methods(profile: str = "quick", *, seeds=None, methods=None, log=Non
             log(f"seed {seed} {m}: training ITAE {res.ratios['itae']:.3f} "
                 f"feasible {res.key[0] == 0} in {wall:.0f} s")
             results.append((m, seed, res.theta, ctx.delta, res, wall))
+            if partial:
+                from spacejax.io import write_json
+
+                write_json(partial, [{"method": r[0], "seed": r[1], "theta": r[2],
+                                      "delta": r[3], "train": r[4].ratios,
+                                      "train_feasible": r[4].key[0] == 0, "wall_s": r[5]}
+                                     for r in results])
     # one held-out set for every result (the first seed's held-out seed), float64, true sign
     cfg0 = base(seed=seeds[0], **{**prof["config"], **config_over})
     n_ho = prof.get("holdout", cfg0.holdout)

@@ -30,6 +30,9 @@ TRAIN_DIST = {"onset_min": 2.0, "onset_max": 22.0, "p_ramp": 0.5, "ramp_max": 8.
 #: dispersion of the controller's initial state: lam_hat(0) ~ U[lo, hi] per joint (the paper
 #: uses 1.5 in case 5.1 and (0.5, 0.8) in case 5.2), v(0) ~ U[-v0_max, v0_max]
 LAM_HAT0_RANGE = (0.5, 1.5)
+#: training limits = goals x (1 - MARGIN): the held-out p99 of max|tau| measured up to
+#: ~0.15 above the training tail mean (docs/tuning.md)
+MARGIN = 0.15
 V0_MAX = 0.2
 
 
@@ -66,12 +69,12 @@ class TuneConfig:
     """
 
     method: str = "cmaes"
-    budget: int = 28160
+    budget: int = 44800
     population: int = 10
     minibatch: int = 128
     train_set: int = 256
-    sigma0: float = 0.3
-    lr: float = 0.03
+    sigma0: float = 0.5
+    lr: float = 0.05
     mu: float = 10.0
     split: float = 0.6
     t_final: float = 30.0
@@ -80,7 +83,7 @@ class TuneConfig:
     seed: int = 0
     holdout_seed: int | None = None
     holdout: int = 1000
-    goals: dict = dataclasses.field(default_factory=lambda: Goals().to_dict())
+    goals: dict = dataclasses.field(default_factory=lambda: Goals(margin=MARGIN).to_dict())
     dist: dict = dataclasses.field(default_factory=lambda: dict(TRAIN_DIST))
     lam_hat0_range: tuple = LAM_HAT0_RANGE
     v0_max: float = V0_MAX

@@ -8,19 +8,11 @@ is a path.
 from __future__ import annotations
 
 import json
-import os
 
 import spacejax as sj
 
-SHIPPED = ("default",)
-_DIR = os.path.join(os.path.dirname(__file__), "shipped")
-
-
-def gains_path(name_or_path) -> str:
-    """The file behind a shipped name ("default") or the path itself."""
-    if isinstance(name_or_path, str) and name_or_path in SHIPPED:
-        return os.path.join(_DIR, f"{name_or_path}.json")
-    return os.fspath(name_or_path)
+from spacejax.io import SHIPPED_GAINS as SHIPPED
+from spacejax.io import resolve_gains as gains_path
 
 
 def load_document(name_or_path) -> dict:

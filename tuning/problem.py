@@ -9,7 +9,7 @@ gains on the *same* scenarios (common random numbers), the problem is::
                 chattering(theta) / chattering(paper) <= chattering_max (default 1.5)
                 lam_error(theta) / lam_error(paper) <= lam_max          (default 1.5)
 
-with the statistics of ``tuning.validate.summarize`` (ITAE and lam error over the runs that
+with the statistics of the held-out table (``tuning.report``: ITAE and lam error over the runs that
 did not diverge, chattering over all runs, success = not diverged and last-window RMS error
 below 1e-2 rad). The 99th percentile of max|tau| has no useful gradient and jumps from one
 scenario to another; the constraint uses its conditional value at risk instead,

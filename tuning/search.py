@@ -37,7 +37,7 @@ from .params import N_THETA
 from .problem import Goals, SUCCESS_TOL, rank_key, ratios, statistics, tail_mean
 
 #: cost of one tanh-Jacobian rollout in true-sign rollouts (measured: docs/tuning.md)
-GRAD_COST = 6.0
+GRAD_COST = 25.0
 METHODS = ("cmaes", "hybrid", "gradient", "random")
 _I = {t: i for i, t in enumerate(TERMS)}
 
@@ -128,9 +128,15 @@ class CMAES:
         self.opt = CMA(mean=np.asarray(theta0, float).copy(), sigma=sigma0,
                        population_size=population, seed=seed)
         self.gen = 0
+        self.means = []
 
     def center(self):
         return np.asarray(self.opt.mean, float)
+
+    def finalists(self, k: int) -> list:
+        """The last ``k`` distribution means: averages over a generation, so less favoured
+        by the luck of one minibatch than the best single candidates."""
+        return [m for m in self.means[-k:]] + [self.center()]
 
     # cmaes drops its random state when pickled (and draws a fresh one when loaded): keep
     # it, so that a resumed run asks for the same candidates as an uninterrupted one
@@ -151,6 +157,7 @@ class CMAES:
         rank = np.empty(len(xs))
         rank[order] = np.arange(len(xs))
         self.opt.tell([(xs[i], float(rank[i])) for i in range(len(xs))])
+        self.means.append(self.center())
         self.gen += 1
         return [Candidate(xs[i], scored[i][0], scored[i][1], ctx.spent, self.name, part)
                 for i in range(len(xs))]
@@ -169,6 +176,9 @@ class RandomSearch:
 
     def center(self):
         return self.theta0
+
+    def finalists(self, k: int) -> list:
+        return []
 
     def step(self, ctx: Context) -> list[Candidate]:
         part = self.gen % len(ctx.parts)
@@ -238,9 +248,14 @@ class GradientAL:
         self.lam = {c: 0.0 for c in self.CONSTRAINTS}
         self.it = 0
         self.skipped = 0
+        self.iterates = []
 
     def center(self):
         return self.theta
+
+    def finalists(self, k: int) -> list:
+        """The current iterate and the average of the last ``k`` iterates."""
+        return [self.theta] + ([np.mean(self.iterates[-k:], axis=0)] if self.iterates else [])
 
     def step(self, ctx: Context) -> list[Candidate]:
         import optax
@@ -265,6 +280,7 @@ class GradientAL:
             return [cand]
         upd, self.opt_state = self.tx.update(g, self.opt_state, self.theta)
         self.theta = np.asarray(optax.apply_updates(self.theta, upd), float)
+        self.iterates.append(self.theta.copy())
         return [cand]
 
 
@@ -283,6 +299,10 @@ class Hybrid:
 
     def center(self):
         return self.grad.center() if self.grad is not None else self.cma.center()
+
+    def finalists(self, k: int) -> list:
+        out = self.cma.finalists(k // 2)
+        return out + (self.grad.finalists(k // 2) if self.grad is not None else [])
 
     def step(self, ctx: Context) -> list[Candidate]:
         if self.grad is None and ctx.spent < self.switch:
@@ -329,9 +349,10 @@ def _record(c: Candidate) -> dict:
             "score": c.key[1], "ratios": c.ratios, "theta": [float(x) for x in c.theta]}
 
 
-def select(ctx: Context, candidates: list, centre, n_final: int) -> tuple:
-    """Re-score the best ``n_final - 1`` distinct candidates and ``centre`` on the whole
-    training set; (theta, ratios, key, finalists) of the best by the feasibility-first order."""
+def select(ctx: Context, candidates: list, extra, n_final: int) -> tuple:
+    """Re-score the best ``n_final`` distinct candidates (by their minibatch rank) and the
+    method's own ``extra`` points (e.g. CMA-ES means) on the whole training set; (theta,
+    ratios, key, finalists) of the best by the feasibility-first order."""
     ranked = sorted(candidates, key=lambda c: c.key)
     picks, seen = [], set()
     for c in ranked:
@@ -339,16 +360,17 @@ def select(ctx: Context, candidates: list, centre, n_final: int) -> tuple:
         if k not in seen:
             seen.add(k)
             picks.append(c.theta)
-        if len(picks) >= n_final - 1:
+        if len(picks) >= n_final:
             break
-    picks.append(np.asarray(centre, float))
+    picks += [np.asarray(x, float) for x in extra]
     thetas = np.stack(picks)
     final = []
     for lo in range(0, len(thetas), ctx.population):
         final += ctx.rescore(thetas[lo:lo + ctx.population])
     best = min(range(len(thetas)), key=lambda i: final[i][1])
     finalists = [{"theta": [float(x) for x in thetas[i]], "ratios": final[i][0],
-                  "feasible": final[i][1][0] == 0, "score": final[i][1][1]}
+                  "feasible": final[i][1][0] == 0, "score": final[i][1][1],
+                  "source": "candidate" if i < len(thetas) - len(extra) else "method"}
                  for i in range(len(thetas))]
     return thetas[best], final[best][0], final[best][1], finalists
 
@@ -368,7 +390,7 @@ def run(method, ctx: Context, budget: float, *, n_final: int | None = None,
         if progress:
             progress(ctx.spent, budget, best, time.perf_counter() - t0)
     n_final = ctx.population if n_final is None else n_final
-    theta, rat, key, finalists = select(ctx, cands, method.center(), n_final)
+    theta, rat, key, finalists = select(ctx, cands, method.finalists(n_final), n_final)
     return SearchResult(theta=theta, ratios=rat, key=key, history=[_record(c) for c in cands],
                         spent=ctx.spent, wall_s=time.perf_counter() - t0, finalists=finalists)
 

@@ -152,7 +152,8 @@ class Tuner:
                 progress(self.ctx.spent, c.budget, best, self.timing["search_s"])
         t1 = time.perf_counter()
         theta, rat, key, finalists = search.select(self.ctx, self.candidates,
-                                                   self.method.center(), c.population)
+                                                   self.method.finalists(c.population),
+                                                   c.population)
         self.timing["select_s"] = time.perf_counter() - t1
         self.result = {"theta": theta, "ratios": rat, "feasible": key[0] == 0,
                        "finalists": finalists}

@@ -47,7 +47,8 @@ def _parser():
     p.add_argument("--t-final", type=float, default=30.0, help="horizon [s]")
     p.add_argument("--dt", type=float, default=1e-3, help="step [s]")
     p.add_argument("--gains", help="JSON file with SMFTCGains fields (top level or under "
-                                   "\"gains\"), e.g. written by a tuner")
+                                   "\"gains\"), e.g. written by a tuner, or 'default' for "
+                                   "the tuner's shipped result")
     p.add_argument("--worst", type=int, default=5, help="worst cases to re-simulate (default 5)")
     p.add_argument("--worst-key", default="rms_error_post",
                    help="metric ranking the worst cases (default rms_error_post)")
