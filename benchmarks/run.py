@@ -32,13 +32,13 @@ import sys
 import time
 from pathlib import Path
 
-from spacejax.io import from_jsonable, to_jsonable
+from spacejax.io import from_jsonable
 
 from ._worker import MARK
+from .report import derive, figure, jsonable, render, scrub
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-GIB = 1024**3
 
 # --------------------------------------------------------------------------------------
 # profiles
@@ -92,16 +92,11 @@ PROFILES = {
 
 SECTIONS = ("throughput", "baselines", "gradient", "compile", "tuning")
 
-TARGETS = dict(f64_rate=8e6, f32_factor=2.0, grad_factor=8.0, grad_mem_bytes=1 * GIB,
-               compile_s=10.0, vs_vectorised=10.0, vs_loop=1000.0, target_batch=1024,
-               target_devices=2)
-
-
 # --------------------------------------------------------------------------------------
 # subprocess plumbing
 # --------------------------------------------------------------------------------------
 
-#: throughput rows: "spacejax" (its XLA setting, spacejax._xla) or "xla-default" (opted out)
+#: throughput rows: "spacejax" (its XLA setting, spacejax.xla) or "xla-default" (opted out)
 XLA_MODES = ("spacejax", "xla-default")
 
 
@@ -248,421 +243,6 @@ def _load():
 
 
 # --------------------------------------------------------------------------------------
-# targets and derived figures
-# --------------------------------------------------------------------------------------
-
-def _rows_ok(rows, xla="spacejax"):
-    """Measured rows of one XLA mode (targets and speed-ups use spacejax's own setting)."""
-    return [r for r in rows if "median_s" in r and r.get("xla", "spacejax") == xla]
-
-
-def xla_speedups(rows) -> list:
-    """spacejax's XLA setting against XLA's default, for each configuration measured both ways."""
-    old = {(r["controller"], r["dtype"], r["devices"], r["batch"]): r
-           for r in _rows_ok(rows, "xla-default")}
-    out = []
-    for r in _rows_ok(rows):
-        o = old.get((r["controller"], r["dtype"], r["devices"], r["batch"]))
-        if o:
-            out.append({"controller": r["controller"], "dtype": r["dtype"], "devices": r["devices"],
-                        "batch": r["batch"], "xla_default_steps_per_s": o["steps_per_s"],
-                        "spacejax_steps_per_s": r["steps_per_s"],
-                        "speedup": r["steps_per_s"] / o["steps_per_s"],
-                        "compile_s": r.get("compile_s"), "xla_default_compile_s": o.get("compile_s")})
-    return out
-
-
-def _best(rows, ctrl, dtype, devices, min_batch=0, exact=None):
-    cand = [r for r in _rows_ok(rows) if r["controller"] == ctrl and r["dtype"] == dtype
-            and r["devices"] == devices and r["batch"] >= min_batch
-            and (exact is None or r["batch"] == exact)]
-    return max(cand, key=lambda r: r["steps_per_s"]) if cand else None
-
-
-def _at_batch(rows, ctrl, dtype, devices, batch):
-    """Row at ``batch`` or, failing that, the largest batch measured below it."""
-    r = _best(rows, ctrl, dtype, devices, exact=batch)
-    if r is not None:
-        return r
-    cand = [x for x in _rows_ok(rows) if x["controller"] == ctrl and x["dtype"] == dtype
-            and x["devices"] == devices and x["batch"] <= batch]
-    return max(cand, key=lambda x: x["batch"]) if cand else None
-
-
-def derive(results: dict) -> dict:
-    """Speed-ups and target checks from the raw results."""
-    T = TARGETS
-    tp = results.get("throughput", [])
-    targets, speedups = [], []
-
-    def add(name, measured, ok, note=""):
-        targets.append({"target": name, "measured": measured,
-                        "result": "n/a" if ok is None else ("pass" if ok else "miss"), "note": note})
-
-    ctrls = sorted({r["controller"] for r in tp}) or []
-    for c in ctrls:
-        r64 = _best(tp, c, "float64", T["target_devices"], T["target_batch"])
-        r32 = _best(tp, c, "float32", T["target_devices"], T["target_batch"])
-        nb = f"no batch >= {T['target_batch']} on {T['target_devices']} devices measured"
-        add(f"{c}: float64 >= {T['f64_rate']:.0e} scenario-steps/s (batch >= {T['target_batch']}, "
-            f"{T['target_devices']} devices)",
-            f"{r64['steps_per_s']:.3g} (batch {r64['batch']})" if r64 else "-",
-            (r64["steps_per_s"] >= T["f64_rate"]) if r64 else None, "" if r64 else nb)
-        ratio = (r32["steps_per_s"] / r64["steps_per_s"]) if (r32 and r64) else None
-        add(f"{c}: float32 >= {T['f32_factor']:g} x {T['f64_rate']:.0e} = "
-            f"{T['f32_factor'] * T['f64_rate']:.1e} scenario-steps/s",
-            (f"{r32['steps_per_s']:.3g} (batch {r32['batch']}; f32/f64 = {ratio:.2f})" if ratio
-             else f"{r32['steps_per_s']:.3g}") if r32 else "-",
-            (r32["steps_per_s"] >= T["f32_factor"] * T["f64_rate"]) if r32 else None,
-            "" if r32 else nb)
-
-    bl = results.get("baselines") or {}
-    for c, res in (bl.get("controllers") or {}).items():
-        for v in res.get("vectorised", []):
-            for dev in sorted({r["devices"] for r in tp}):
-                sj = _at_batch(tp, c, "float64", dev, v["batch"])
-                if sj:
-                    speedups.append({"controller": c, "baseline": "NumPy vectorised", "batch": v["batch"],
-                                     "baseline_steps_per_s": v["steps_per_s"], "spacejax_batch": sj["batch"],
-                                     "devices": dev, "spacejax_steps_per_s": sj["steps_per_s"],
-                                     "speedup": sj["steps_per_s"] / v["steps_per_s"]})
-        lp = res.get("loop")
-        ivp = [r for r in res.get("ivp", []) if r.get("equiv_steps", 0) > 0]
-        ivp_rate = (sum(r["equiv_steps"] for r in ivp) / sum(r["wall_s"] for r in ivp)) if ivp else None
-        for dev in sorted({r["devices"] for r in tp}):
-            sj = _at_batch(tp, c, "float64", dev, T["target_batch"])
-            if not sj:
-                continue
-            if lp:
-                speedups.append({"controller": c, "baseline": "per-scenario NumPy loop", "batch": 1,
-                                 "baseline_steps_per_s": lp["steps_per_s"], "spacejax_batch": sj["batch"],
-                                 "devices": dev, "spacejax_steps_per_s": sj["steps_per_s"],
-                                 "speedup": sj["steps_per_s"] / lp["steps_per_s"]})
-            if ivp_rate:
-                speedups.append({"controller": c, "baseline": f"solve_ivp {ivp[0]['method']} (per 1 ms of "
-                                 "simulated time)", "batch": 1, "baseline_steps_per_s": ivp_rate,
-                                 "spacejax_batch": sj["batch"], "devices": dev,
-                                 "spacejax_steps_per_s": sj["steps_per_s"],
-                                 "speedup": sj["steps_per_s"] / ivp_rate})
-    for c in sorted({s["controller"] for s in speedups}):
-        for base, goal in (("NumPy vectorised", T["vs_vectorised"]), ("per-scenario NumPy loop", T["vs_loop"])):
-            rows = [s for s in speedups if s["controller"] == c and s["baseline"] == base]
-            if base == "NumPy vectorised" and rows:
-                below = [x["batch"] for x in rows if x["batch"] <= T["target_batch"]]
-                pick = max(below) if below else min(x["batch"] for x in rows)
-                rows = [s for s in rows if s["batch"] == pick]
-            one = [s for s in rows if s["devices"] == 1]
-            two = [s for s in rows if s["devices"] == 2]
-            if not one:
-                continue
-            s1 = one[0]
-            meas = f"{s1['speedup']:.3g}x on 1 device" + (f" ({two[0]['speedup']:.3g}x on 2)" if two else "")
-            note = (f"NumPy batch {s1['batch']}, spacejax batch {s1['spacejax_batch']}"
-                    if base == "NumPy vectorised" else f"spacejax batch {s1['spacejax_batch']}")
-            if s1["spacejax_batch"] != T["target_batch"] or (base == "NumPy vectorised" and s1["batch"] != T["target_batch"]):
-                note += f" (the target is stated at batch {T['target_batch']})"
-            add(f"{c}: spacejax >= {goal:g}x {base} (float64)", meas, s1["speedup"] >= goal, note)
-
-    gr = results.get("gradient", [])
-    fwd = [g for g in gr if g.get("mode") == "forward" and "median_s" in g]
-    for g in gr:
-        if "median_s" not in g:
-            continue
-        if fwd and g["mode"] != "forward":
-            g["ratio_to_forward"] = g["median_s"] / fwd[0]["median_s"]
-            lab = ("reverse, checkpoint %s" % g["checkpoint"] if g["mode"] == "reverse"
-                   else f"forward mode, {g.get('n_params', '?')} JVPs")
-            add(f"gradient ({lab}) <= {T['grad_factor']:g}x forward", f"{g['ratio_to_forward']:.2f}x",
-                g["ratio_to_forward"] <= T["grad_factor"])
-        if g["mode"] != "forward" and g.get("hwm_total_kb"):
-            lab = ("reverse, checkpoint %s" % g["checkpoint"] if g["mode"] == "reverse"
-                   else f"forward mode, {g.get('n_params', '?')} JVPs")
-            add(f"gradient ({lab}) peak RSS < {T['grad_mem_bytes'] / GIB:g} GiB",
-                f"{g['hwm_total_kb'] / 1024:.0f} MiB", g["hwm_total_kb"] * 1024 < T["grad_mem_bytes"],
-                "whole process (JAX runtime and compilation included)")
-    for r in (results.get("compile") or {}).get("rows", []):
-        if "compile_s" in r:
-            add(f"compile {r['entry']} < {T['compile_s']:g} s", f"{r['compile_s']:.2f} s",
-                r["compile_s"] < T["compile_s"])
-            add(f"no recompilation: {r['entry']}, 2nd call with new values",
-                f"{r['n_compiles_second']} compilations", r["n_compiles_second"] == 0,
-                ", ".join(r.get("recompiled", [])))
-    return {"targets": targets, "speedups": speedups, "xla_speedups": xla_speedups(tp)}
-
-
-# --------------------------------------------------------------------------------------
-# rendering
-# --------------------------------------------------------------------------------------
-
-def _g(x, nd=3):
-    if x is None:
-        return "-"
-    if isinstance(x, bool):
-        return str(x)
-    if isinstance(x, int):
-        return str(x)
-    if isinstance(x, float):
-        if math.isnan(x):
-            return "nan"
-        if math.isinf(x):
-            return "inf"
-        return f"{x:.{nd}g}"
-    return str(x)
-
-
-def _table(header, rows):
-    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    for r in rows:
-        out.append("| " + " | ".join(_g(v) if not isinstance(v, str) else v for v in r) + " |")
-    return out
-
-
-def render(res: dict) -> str:
-    m = res["meta"]
-    L = [f"# spacejax benchmarks: profile `{res['profile']}`", ""]
-    L += [f"- date: {m['date']}",
-          f"- device: {m.get('device', '?')}; JAX {m.get('jax')} (jaxlib {m.get('jaxlib')}); "
-          f"NumPy {m['numpy']}; SciPy {m.get('scipy')}; Python {m['python']}",
-          f"- CPUs: {m['cpu_count']} ({m.get('cpus_usable')} usable), {m.get('cpu_model')}",
-          f"- dtypes: {', '.join(m['dtypes'])}; git: {m.get('git')}",
-          f"- load average (1, 5, 15 min) at start {m.get('load_avg_start')}, at end {m.get('load_avg_end')}"
-          # only the load at the start says whether others used the machine: the end value
-          # includes this run's own workers
-          + ("  **machine was loaded: timings are pessimistic**"
-             if m.get("load_avg_start") and m["load_avg_start"][0] > 0.5 * (m.get("cpus_usable") or 1)
-             else ""),
-          f"- wall time {res.get('wall_s', 0):.0f} s; figures: median of repeats after a warm-up call; "
-          "compile time apart", ""]
-    tp = res.get("throughput")
-    if tp is not None:
-        L += ["## 1. Rollout throughput (metrics only)", ""]
-        rows = []
-        for r in tp:
-            state = r.get("error") or r.get("skipped") or ""
-            rows.append([r["controller"] + (" (XLA default)" if r.get("xla") == "xla-default" else ""),
-                         r["dtype"], r["devices"], r["batch"],
-                         f"{r['t_final']:g} s / {r['n_steps']}", r.get("compile_s"), r.get("median_s"),
-                         f"{r['steps_per_s']:.3g}" if "steps_per_s" in r else "-",
-                         r.get("engine", "-"), state])
-        L += _table(["controller", "dtype", "devices", "batch", "horizon / steps", "compile [s]",
-                     "median [s]", "scenario-steps/s", "engine", "note"], rows) + [""]
-        xs = res.get("derived", {}).get("xla_speedups", [])
-        if xs:
-            L += ["spacejax's XLA setting (one compiled function per rollout loop, see "
-                  "`spacejax/_xla.py`) against XLA's default (`SPACEJAX_XLA_DEFAULTS=1`), same run:", ""]
-            L += _table(["controller", "dtype", "devices", "batch", "XLA default steps/s",
-                         "spacejax steps/s", "speed-up", "compile [s] default / spacejax"],
-                        [[x["controller"], x["dtype"], x["devices"], x["batch"],
-                          f"{x['xla_default_steps_per_s']:.3g}", f"{x['spacejax_steps_per_s']:.3g}",
-                          f"{x['speedup']:.2f}x", f"{_g(x['xla_default_compile_s'])} / {_g(x['compile_s'])}"]
-                         for x in xs]) + [""]
-        if res.get("figure"):
-            L += [f"![throughput vs batch]({res['figure']})", ""]
-    bl = res.get("baselines")
-    if bl is not None:
-        L += ["## 2. Baselines (same equations and scenarios, float64)", ""]
-        if bl.get("onset_scale", 1.0) < 1.0:
-            L += [f"Fault onsets and ramps of the sampled scenarios scaled by {bl['onset_scale']:.3g} "
-                  "(horizon / 30 s) so that the short baseline horizons contain the faults; "
-                  "rates are per 1 ms scenario-step.", ""]
-        if not bl.get("ok", True):
-            L += [f"failed: {bl.get('error')}", ""]
-        rows = []
-        for c, r in (bl.get("controllers") or {}).items():
-            for v in r["vectorised"]:
-                rows.append([c, "NumPy vectorised (a)", v["batch"], f"{v['t_final']:g} s", v["median_s"],
-                             f"{v['steps_per_s']:.3g}", "-"])
-            lp = r["loop"]
-            rows.append([c, "per-scenario NumPy loop (b)", f"{lp['n']} x 1", f"{lp['t_final']:g} s",
-                         lp["wall_s"], f"{lp['steps_per_s']:.3g}", "-"])
-            for i, v in enumerate(r["ivp"]):
-                rows.append([c, f"solve_ivp {v['method']} (c), scenario {i}", 1,
-                             f"{v['t_reached']:.3g} of {res['config']['baselines']['ivp']['t_final']:g} s",
-                             v["wall_s"], f"{v['equiv_steps'] / v['wall_s']:.3g}" if v["wall_s"] > 0 else "-",
-                             f"nfev {v['nfev']}" + (", capped" if v["capped"] else "")
-                             + ("" if v["success"] or v["capped"] else f", {v['message']}")])
-        L += _table(["controller", "implementation", "batch", "horizon", "wall [s]",
-                     "scenario-steps/s (1 ms steps)", "note"], rows) + [""]
-        sp = res.get("derived", {}).get("speedups", [])
-        if sp:
-            L += ["Speed-up of spacejax (float64) over each baseline:", ""]
-            L += _table(["controller", "baseline", "baseline batch", "baseline steps/s", "spacejax batch",
-                         "devices", "spacejax steps/s", "speed-up"],
-                        [[s["controller"], s["baseline"], s["batch"], f"{s['baseline_steps_per_s']:.3g}",
-                          s["spacejax_batch"], s["devices"], f"{s['spacejax_steps_per_s']:.3g}",
-                          f"{s['speedup']:.3g}x"] for s in sp]) + [""]
-        rows = []
-        for c, r in (bl.get("controllers") or {}).items():
-            for lab, a in r.get("agreement", {}).items():
-                keys = [k for k in a if k not in ("n", "t_final", "max_momentum_abs", "status_equal")]
-                worst = max(keys, key=lambda k: a[k])
-                rows.append([c, lab, a["n"], f"{a['t_final']:g} s", a["rms_error"], a["itae_post"],
-                             a["chattering"], f"{worst} {_g(a[worst])}", a["max_momentum_abs"],
-                             str(a["status_equal"])])
-        if rows:
-            L += ["Agreement with spacejax (max relative difference over scenarios and joints):", ""]
-            L += _table(["controller", "baseline", "scenarios", "horizon", "rms_error", "itae_post",
-                         "chattering", "worst metric", "max_momentum abs diff", "status equal"], rows) + [""]
-    gr = res.get("gradient")
-    if gr is not None:
-        L += ["## 3. Gradient of the tuning loss vs the forward rollout (float64, 1 device)", ""]
-        desc = sorted({g["loss_description"] for g in gr if g.get("loss_description")})
-        if desc:
-            L += [f"Loss: {'; '.join(desc)}. Fault onsets scaled into the horizon when it is "
-                  "shorter than 30 s. Peak RSS is the process high-water mark (VmHWM: JAX "
-                  "runtime, compilation and buffers); 'during runs' resets it after compiling.", ""]
-        rows = []
-        for g in gr:
-            if "median_s" not in g:
-                rows.append([g.get("mode", "?"), "-", "-", "-", "-", "-", "-", "-", "-", "-",
-                             g.get("error", "failed")])
-                continue
-            lab = {"forward": "forward rollout only", "reverse": "reverse (value_and_grad)",
-                   "forward_mode": "forward mode (jvp per gain, = jacfwd)"}[g["mode"]]
-            rows.append([lab, g["batch"], f"{g['t_final']:g} s", g["checkpoint"] or "-", g["compile_s"],
-                         g["median_s"], f"{g['ratio_to_forward']:.2f}x" if "ratio_to_forward" in g
-                         else ("1x" if g["mode"] == "forward" else "-"),
-                         f"{g['rss_exec_start_kb'] / 1024:.0f}" if g.get("rss_exec_start_kb") else "-",
-                         f"{g['hwm_total_kb'] / 1024:.0f}" if g.get("hwm_total_kb") else "-",
-                         f"{g['hwm_exec_kb'] / 1024:.0f}" if g.get("hwm_exec_kb") else "-",
-                         f"value {g['value']:.4g}" + (f", |grad| {g['grad_norm']:.3g}"
-                                                      + ("" if g["grad_finite"] else " NON-FINITE")
-                                                      if g.get("grad_norm") is not None else "")])
-        L += _table(["mode", "batch", "horizon", "checkpoint", "compile [s]", "median [s]", "vs forward",
-                     "RSS after compile [MiB]", "peak RSS [MiB]", "peak RSS during runs [MiB]", "note"],
-                    rows) + [""]
-        gv = [g for g in gr if g.get("grad") and g["mode"] in ("reverse", "forward_mode")]
-        if len({g["mode"] for g in gv}) == 2:
-            import numpy as np
-
-            a = np.asarray([g for g in gv if g["mode"] == "forward_mode"][0]["grad"])
-            for g in gv:
-                if g["mode"] == "reverse" and len(g["grad"]) == a.size:
-                    d = float(np.max(np.abs(np.asarray(g["grad"]) - a)) / max(np.max(np.abs(a)), 1e-300))
-                    L += [f"Reverse (checkpoint {g['checkpoint']}) vs forward-mode gradient: max |difference| "
-                          f"/ max |gradient| = {d:.2e}.", ""]
-    cp = res.get("compile")
-    if cp is not None:
-        L += ["## 4. Compile time per entry point (fresh process) and recompilation check", ""]
-        rows = []
-        for r in cp.get("rows", []):
-            if "compile_s" not in r:
-                rows.append([r["entry"], "-", "-", "-", "-", r.get("error", "failed")])
-                continue
-            rows.append([r["entry"], r["compile_s"], r["first_call_s"], r["second_call_s"],
-                         f"{r['n_compiles_first']} / {r['n_compiles_second']}",
-                         ", ".join(r.get("recompiled", [])) or "-"])
-        L += _table(["entry point", "compile [s] (trace + lower + XLA)", "1st call [s]",
-                     "2nd call, new values [s]", "XLA compilations 1st / 2nd", "recompiled"], rows)
-        L += [f"(horizon {cp.get('t_final', '?')} s at dt {cp.get('dt', '?')} s)", ""]
-    tu = res.get("tuning")
-    if tu is not None:
-        L += ["## 5. Tuning: CMA-ES vs gradient descent", ""]
-        if tu.get("available"):
-            L += [f"{tu['function']}({', '.join(f'{k}={v!r}' for k, v in tu['kwargs'].items())}) in "
-                  f"{tu['wall_s']:.1f} s (compilation included):", ""]
-            r = tu.get("result") if isinstance(tu.get("result"), dict) else {}
-            rows = []
-            for meth in ("gradient", "cmaes"):
-                m_ = r.get(meth)
-                if isinstance(m_, dict) and m_.get("heldout_loss"):
-                    last = lambda k: (m_.get(k) or [None])[-1] if isinstance(m_.get(k), list) else m_.get(k)
-                    rows.append([meth, last("rollouts"), last("wall_s"), m_["heldout_loss"][0],
-                                 last("heldout_loss"), last("heldout_loss_smooth"),
-                                 ", ".join(f"{k} {m_[k]}" for k in ("batch", "popsize", "generations", "mode")
-                                           if k in m_)])
-            if rows:
-                L += _table(["method", "rollouts", "wall [s] (as reported)", "held-out loss, start",
-                             "held-out loss, end", "held-out loss (smooth sign), end", "settings"], rows)
-                L += ["", f"(budget {r.get('budget_rollouts')} rollouts, {r.get('heldout_n')} held-out "
-                      "scenarios; full result in the JSON file)", ""]
-            else:
-                L += ["```", json.dumps(tu.get("result"), indent=1)[:3000], "```", ""]
-        elif tu.get("ok") is False:
-            L += [f"failed: {tu.get('error')}", ""]
-        else:
-            L += [f"not available: {tu.get('reason')}", ""]
-    d = res.get("derived", {})
-    if d.get("targets"):
-        L += ["## Targets (2-core CPU)", ""]
-        L += _table(["target", "measured", "result", "note"],
-                    [[t["target"], t["measured"], t["result"], t["note"]] for t in d["targets"]]) + [""]
-    if res.get("errors"):
-        L += ["## Errors", ""] + [f"- {e}" for e in res["errors"]] + [""]
-    return "\n".join(L)
-
-
-def figure(res: dict, path: Path):
-    """Scenario-steps/s vs batch size (log-log), spacejax lines and NumPy baselines."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib.figure import Figure
-
-    tp = _rows_ok(res.get("throughput") or [])
-    if not tp:
-        return None
-    ctrls = sorted({r["controller"] for r in tp})
-    fig = Figure(figsize=(5.5 * len(ctrls), 4.2), layout="constrained")
-    axes = fig.subplots(1, len(ctrls), squeeze=False)[0]
-    bl = (res.get("baselines") or {}).get("controllers") or {}
-    for ax, c in zip(axes, ctrls):
-        keys = sorted({(r["dtype"], r["devices"]) for r in tp if r["controller"] == c})
-        for i, (dt_, dev) in enumerate(keys):
-            rr = sorted([r for r in tp if r["controller"] == c and r["dtype"] == dt_ and r["devices"] == dev],
-                        key=lambda r: r["batch"])
-            ax.plot([r["batch"] for r in rr], [r["steps_per_s"] for r in rr], "o-" if dt_ == "float64" else "s--",
-                    color=f"C{dev - 1}", alpha=1.0 if dt_ == "float64" else 0.7,
-                    label=f"spacejax {dt_}, {dev} device{'s' if dev > 1 else ''}")
-        old = _rows_ok(res.get("throughput") or [], "xla-default")
-        for dt_, dev in sorted({(r["dtype"], r["devices"]) for r in old if r["controller"] == c}):
-            rr = sorted([r for r in old if r["controller"] == c and r["dtype"] == dt_ and r["devices"] == dev],
-                        key=lambda r: r["batch"])
-            ax.plot([r["batch"] for r in rr], [r["steps_per_s"] for r in rr], "x:", color=f"C{dev - 1}",
-                    alpha=0.45, lw=1, label=f"XLA default {dt_}, {dev} device{'s' if dev > 1 else ''}")
-        b = bl.get(c)
-        if b:
-            v = sorted(b["vectorised"], key=lambda x: x["batch"])
-            ax.plot([x["batch"] for x in v], [x["steps_per_s"] for x in v], "^:", color="C3",
-                    label="NumPy vectorised (float64)")
-            if b.get("loop"):
-                ax.axhline(b["loop"]["steps_per_s"], color="C4", ls="-.", lw=1, label="per-scenario NumPy loop")
-            ivp = [r for r in b.get("ivp", []) if r.get("wall_s", 0) > 0 and r.get("equiv_steps", 0) > 0]
-            if ivp:
-                rate = sum(r["equiv_steps"] for r in ivp) / sum(r["wall_s"] for r in ivp)
-                ax.axhline(rate, color="C5", ls=":", lw=1, label=f"solve_ivp {ivp[0]['method']}")
-        ax.axhline(TARGETS["f64_rate"], color="k", lw=0.6, ls="--", label="target f64, 2 devices")
-        ax.set_xscale("log", base=2)
-        ax.set_yscale("log")
-        ax.set_xlabel("batch size [scenarios]")
-        ax.set_ylabel("scenario-steps / s")
-        ax.set_title(f"{c}: metrics-only rollout, dt = {res['config']['dt'] * 1e3:g} ms", fontsize=10)
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.savefig(path, dpi=120)
-    return path.name
-
-
-def _scrub(s: str) -> str:
-    """Drop machine-specific absolute paths (tracebacks) from text written to files."""
-    for prefix, rep in ((str(ROOT), "."), (sys.prefix, "<python>"), (os.path.expanduser("~"), "~")):
-        if prefix and len(prefix) > 1:
-            s = s.replace(prefix, rep)
-    return s
-
-
-def _jsonable(x):
-    """spacejax.io's JSON convention, with machine paths scrubbed from strings."""
-    if isinstance(x, str):
-        return _scrub(x)
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    return to_jsonable(x)
-
-
-# --------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------
 
@@ -796,77 +376,73 @@ def _write(results, files, a, log):
             results["figure"] = figure(results, files["png"])
         except Exception as e:  # the figure is a convenience
             results["errors"].append(f"figure: {type(e).__name__}: {e}")
-    md = _scrub(render(results))
+    md = scrub(render(results))
     results["files"] = {k: p.name for k, p in files.items() if k != "png" or results.get("figure")}
-    files["json"].write_text(json.dumps(_jsonable(results), indent=1) + "\n")
+    files["json"].write_text(json.dumps(jsonable(results), indent=1) + "\n")
     files["md"].write_text(md + "\n")
     print(md)
     log(f"wrote {', '.join(str(files[k]) for k in results['files'])}")
 
 
-def main(argv=None) -> int:
-    a = parser().parse_args(argv)
-    try:
-        cfg = configure(a)
-        sections = a.only or list(SECTIONS)
-        bad = [s for s in sections if s not in SECTIONS]
-        if bad:
-            raise ValueError(f"--only {','.join(bad)}: sections are {', '.join(SECTIONS)}")
-        out = Path(a.out) if a.out else HERE / "results"
-        if out.exists() and not out.is_dir():
-            raise ValueError(f"--out {out}: exists and is not a directory")
-        stem = a.name or (f"benchmark_{'merged' if a.merge else a.profile}_"
-                          f"{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}")
-        if not re.fullmatch(r"[A-Za-z0-9_.\-]+", stem):
-            raise ValueError(f"--name {stem!r}: use letters, digits, '_', '-', '.'")
-        files = {ext: out / f"{stem}.{ext}" for ext in ("json", "md", "png")}
-        clash = [str(p) for p in files.values() if p.exists()]
-        if clash and not a.force:
-            raise ValueError(f"{', '.join(clash)} exist (use --force to overwrite or --name)")
-    except ValueError as e:
-        print(f"benchmarks.run: error: {e}", file=sys.stderr)
-        return 2
+def _plan(a):
+    """(cfg, sections, output files) from the parsed options; ValueError on bad ones."""
+    cfg = configure(a)
+    sections = a.only or list(SECTIONS)
+    bad = [s for s in sections if s not in SECTIONS]
+    if bad:
+        raise ValueError(f"--only {','.join(bad)}: sections are {', '.join(SECTIONS)}")
+    out = Path(a.out) if a.out else HERE / "results"
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a directory")
+    stem = a.name or (f"benchmark_{'merged' if a.merge else a.profile}_"
+                      f"{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    if not re.fullmatch(r"[A-Za-z0-9_.\-]+", stem):
+        raise ValueError(f"--name {stem!r}: use letters, digits, '_', '-', '.'")
+    files = {ext: out / f"{stem}.{ext}" for ext in ("json", "md", "png")}
+    clash = [str(p) for p in files.values() if p.exists()]
+    if clash and not a.force:
+        raise ValueError(f"{', '.join(clash)} exist (use --force to overwrite or --name)")
+    return cfg, sections, files
 
-    log = (lambda s: None) if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
-    if a.merge:
-        try:
-            results = merge(a.merge)
-        except (OSError, ValueError, KeyError) as e:
-            print(f"benchmarks.run: error: --merge: {type(e).__name__}: {e}", file=sys.stderr)
-            return 2
-        _write(results, files, a, log)
-        return 0
+
+def _collect(results, sec, dev, task, r):
+    """File one worker result ``r`` of ``task`` (section ``sec``) into ``results``."""
+    if not r.get("ok"):
+        results["errors"].append(f"{sec} ({task.get('task')}, {dev} device(s)"
+                                 + (f", mode {task['mode']}" if "mode" in task else "")
+                                 + f"): {r.get('error')}" + (f"\n{r['stderr_tail']}" if r.get("stderr_tail") else ""))
+    if sec == "throughput":
+        for row in r.get("rows", []):
+            row.update(xla=task["xla"], xla_setting=r.get("xla_setting"))
+        results.setdefault("throughput", []).extend(r.get("rows", []))
+        for row in r.get("rows", []):
+            if row.get("n_devices_used") not in (None, dev):
+                results["errors"].append(f"throughput asked for {dev} devices, used {row['n_devices_used']}")
+    elif sec == "gradient":
+        results.setdefault("gradient", []).append({**task, **r} if r.get("ok") else
+                                                  {"mode": task["mode"], "error": r.get("error")})
+    elif sec == "compile":
+        cp = results.setdefault("compile", {"rows": [], "t_final": task["t_final"], "dt": task["dt"]})
+        cp["rows"].append(r["row"] if r.get("ok") else
+                          {"entry": task["entry"], "error": r.get("error")})
+    else:
+        results[sec] = r
+
+
+def measure(cfg, sections, profile, log) -> dict:
+    """Run the worker tasks of ``sections`` (``cfg["jobs"]`` at once); the result dict."""
     t0 = time.perf_counter()
     meta = environment(cfg["dtypes"])
     tasks = build_tasks(cfg, sections)
-    log(f"benchmarks.run: profile {a.profile}, {len(tasks)} worker task(s), jobs {cfg['jobs']}")
-    results = {"profile": a.profile, "config": cfg, "sections": sections, "meta": meta, "errors": []}
+    log(f"benchmarks.run: profile {profile}, {len(tasks)} worker task(s), jobs {cfg['jobs']}")
+    results = {"profile": profile, "config": cfg, "sections": sections, "meta": meta, "errors": []}
     timeout = cfg["timeout_s"]
     with cf.ThreadPoolExecutor(max_workers=cfg["jobs"]) as ex:
         futs = [(sec, dev, task, ex.submit(run_task, task, devices=dev, timeout_s=timeout, log=log))
                 for sec, dev, task in tasks]
         outs = [(sec, dev, task, f.result()) for sec, dev, task, f in futs]
     for sec, dev, task, r in outs:
-        if not r.get("ok"):
-            results["errors"].append(f"{sec} ({task.get('task')}, {dev} device(s)"
-                                     + (f", mode {task['mode']}" if "mode" in task else "")
-                                     + f"): {r.get('error')}" + (f"\n{r['stderr_tail']}" if r.get("stderr_tail") else ""))
-        if sec == "throughput":
-            for row in r.get("rows", []):
-                row.update(xla=task["xla"], xla_setting=r.get("xla_setting"))
-            results.setdefault("throughput", []).extend(r.get("rows", []))
-            for row in r.get("rows", []):
-                if row.get("n_devices_used") not in (None, dev):
-                    results["errors"].append(f"throughput asked for {dev} devices, used {row['n_devices_used']}")
-        elif sec == "gradient":
-            results.setdefault("gradient", []).append({**task, **r} if r.get("ok") else
-                                                      {"mode": task["mode"], "error": r.get("error")})
-        elif sec == "compile":
-            cp = results.setdefault("compile", {"rows": [], "t_final": task["t_final"], "dt": task["dt"]})
-            cp["rows"].append(r["row"] if r.get("ok") else
-                              {"entry": task["entry"], "error": r.get("error")})
-        else:
-            results[sec] = r
+        _collect(results, sec, dev, task, r)
     for sec in sections:
         if sec == "throughput":
             results.setdefault("throughput", [])
@@ -876,6 +452,25 @@ def main(argv=None) -> int:
             results.setdefault("compile", {"rows": []})
     meta["load_avg_end"] = _load()
     results["wall_s"] = time.perf_counter() - t0
+    return results
+
+
+def main(argv=None) -> int:
+    a = parser().parse_args(argv)
+    try:
+        cfg, sections, files = _plan(a)
+    except ValueError as e:
+        print(f"benchmarks.run: error: {e}", file=sys.stderr)
+        return 2
+    log = (lambda s: None) if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    if a.merge:
+        try:
+            results = merge(a.merge)
+        except (OSError, ValueError, KeyError) as e:
+            print(f"benchmarks.run: error: --merge: {type(e).__name__}: {e}", file=sys.stderr)
+            return 2
+    else:
+        results = measure(cfg, sections, a.profile, log)
     _write(results, files, a, log)
     return 0
 
