@@ -70,7 +70,7 @@ def task_throughput(p):
 
     n_steps = int(round(p["t_final"] / p["dt"]))
     batches = sorted(p["batches"])
-    batch_all, sc_all = cm.sample(p["seed"], max(batches))
+    sc_all = cm.sample(p["seed"], max(batches))
     rows = []
     for ctrl_name in p["controllers"]:
         for dtype in p["dtypes"]:
@@ -86,8 +86,7 @@ def task_throughput(p):
                         rows.append(row)
                         continue
                 try:
-                    sc = sc_all.take(slice(0, n)) if sc_all is not None else None
-                    eng = cm.Engine(batch_all.take(n), sc, cm.make_controller(ctrl_name),
+                    eng = cm.Engine(cm.head(sc_all, n), cm.make_controller(ctrl_name),
                                     t_final=p["t_final"], dt=p["dt"], dtype=dtype,
                                     devices=p["devices"], kind=p.get("engine", "auto"))
                     m = eng.warm_up()
@@ -118,12 +117,9 @@ def task_baselines(p):
     dt = p["dt"]
     vb = p["vectorised"]
     n_max = max(max(vb["batches"]), p["loop"]["n"], p["ivp"]["n"], p.get("agree_n", 16))
-    batch_all, sc_all = cm.sample(p["seed"], n_max)
     T = vb["t_final"]
     # fault onsets and ramps scaled by T / 30 s so that the short baseline horizon sees them
-    batch_all = cm.scale_onsets(batch_all, T)
-    if sc_all is not None:
-        sc_all = cm.scenarios_like(sc_all, batch_all)
+    sc_all = cm.scale_onsets(cm.sample(p["seed"], n_max), T)
     model = cm.model_to_baseline()
     out = {"controllers": {}, "onset_scale": min(1.0, T / 30.0)}
     for ctrl_name in p["controllers"]:
@@ -134,7 +130,7 @@ def task_baselines(p):
         # (a) vectorised NumPy
         vec_metrics = None
         for n in sorted(vb["batches"]):
-            sc = cm.to_baseline(batch_all.take(n))
+            sc = cm.to_baseline(cm.head(sc_all, n))
             bl.rollout_vectorised(bl.take(sc, np.arange(min(n, 2))), cd, model, t_final=10 * dt, dt=dt)
             times, m = [], None
             for _ in range(max(1, vb["repeats"])):
@@ -147,7 +143,7 @@ def task_baselines(p):
             vec_metrics = (n, m)
         # (b) per-scenario loop: the first scenarios, same horizon
         n_loop = p["loop"]["n"]
-        sc = cm.to_baseline(batch_all.take(n_loop))
+        sc = cm.to_baseline(cm.head(sc_all, n_loop))
         bl.rollout_loop(bl.take(sc, [0]), cd, model, t_final=5 * dt, dt=dt)
         times = []
         for _ in range(max(1, p["loop"].get("repeats", vb["repeats"]))):
@@ -162,8 +158,8 @@ def task_baselines(p):
         n_vec, vec_m = vec_metrics
         n_ag = max(1, min(p.get("agree_n", 16), n_vec))
         n_ref = max(n_ag, n_loop)
-        eng = cm.Engine(batch_all.take(n_ref), sc_all.take(slice(0, n_ref)) if sc_all is not None else None,
-                        c, t_final=T, dt=dt, dtype="float64", devices=1, kind=p.get("engine", "auto"))
+        eng = cm.Engine(cm.head(sc_all, n_ref), c, t_final=T, dt=dt, dtype="float64", devices=1,
+                        kind=p.get("engine", "auto"))
         ref_all = cm.metrics_dict(eng.warm_up())
         for label, m_np, n in (("vectorised", vec_m, n_ag), ("loop", loop_m, n_loop)):
             ref = {k: v[:n] for k, v in ref_all.items()}
@@ -176,7 +172,7 @@ def task_baselines(p):
             res["agreement"][label] = agree
         # (c) solve_ivp per scenario
         ip = p["ivp"]
-        sc = cm.to_baseline(batch_all.take(ip["n"]))
+        sc = cm.to_baseline(cm.head(sc_all, ip["n"]))
         for i in range(ip["n"]):
             r = bl.solve_ivp_scenario(sc, i, cd, model, t_final=ip["t_final"], method=ip["method"],
                                       rtol=ip["rtol"], atol=ip["atol"], time_cap=ip["time_cap"],
@@ -200,11 +196,10 @@ def task_grad(p):
     from . import common as cm
 
     dtype = jnp.dtype(p.get("dtype", "float64"))
-    batch, _ = cm.sample(p["seed"], p["batch"])
-    batch = cm.scale_onsets(batch, p["t_final"])
+    scen = cm.scale_onsets(cm.sample(p["seed"], p["batch"]), p["t_final"])
     mode = p["mode"]
     ck = p.get("checkpoint") if mode == "reverse" else None
-    prog = cm.LossProgram(batch, mode=mode, t_final=p["t_final"], dt=p["dt"], checkpoint=ck,
+    prog = cm.LossProgram(scen, mode=mode, t_final=p["t_final"], dt=p["dt"], checkpoint=ck,
                           dtype=dtype, source=p.get("loss", "auto"))
     args0 = prog.args(0.0)
     rss_ready = _status_kb("VmRSS")
@@ -257,18 +252,17 @@ def task_compile(p):
                                   step_fault((8.0, 12.0), (0.4, 0.7)), t_final=T, dt=dt, decimate=dec)
     elif entry == "chunk":
         n = p["batch"]
-        b1, s1 = cm.sample(p["seed"], n)
-        b2, s2 = cm.sample(p["seed"] + 1, n)
+        s1 = cm.sample(p["seed"], n)
+        s2 = cm.sample(p["seed"] + 1, n)
         ctrl = cm.make_controller("smftc")
-        eng = lambda b, s: cm.Engine(b, s, ctrl, t_final=T, dt=dt, dtype="float64", devices=1, kind=kind)()
+        eng = lambda s: cm.Engine(s, ctrl, t_final=T, dt=dt, dtype="float64", devices=1, kind=kind)()
         uses_sweep = kind != "vmap"
         name = f"metrics-only chunk ({'run_sweep' if uses_sweep else 'jit(vmap(simulate))'}, batch {n})"
-        first, second = (lambda: eng(b1, s1)), (lambda: eng(b2, s2))
+        first, second = (lambda: eng(s1)), (lambda: eng(s2))
     elif entry == "value_and_grad":
         ng = p["grad_batch"]
-        bg, _ = cm.sample(p["seed"], ng)
-        bg = cm.scale_onsets(bg, T)
-        prog = cm.LossProgram(bg, mode="reverse", t_final=T, dt=dt, checkpoint=p.get("checkpoint"),
+        sg = cm.scale_onsets(cm.sample(p["seed"], ng), T)
+        prog = cm.LossProgram(sg, mode="reverse", t_final=T, dt=dt, checkpoint=p.get("checkpoint"),
                               source=p.get("loss", "auto"))
         a0, a1 = prog.args(0.0), jax.block_until_ready(prog.args(0.05))  # new values, made
         name = (f"value_and_grad step ({prog.source}, batch {ng}, "  # outside the counted calls

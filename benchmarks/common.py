@@ -19,9 +19,9 @@ import jax.numpy as jnp
 from spacejax import ctc, paper_robot, simulate, smftc
 from spacejax.controllers import CTC, SMFTC, SMFTCGains
 
-from . import baselines
+from spacejax import Scenarios, run_sweep, sample_scenarios
 
-from spacejax.sweep import run_sweep as _run_sweep, sample_scenarios as _sample_scenarios
+from . import baselines
 
 GAIN_NAMES = tuple(f.name for f in dataclasses.fields(SMFTCGains))
 
@@ -39,53 +39,40 @@ def make_controller(name: str, *, sign="hard"):
 # scenarios
 # --------------------------------------------------------------------------------------
 
-class Batch:
-    """Plain-array batch of scenarios: robot (plant, (B,) leaves), fault, reference, x0."""
-
-    def __init__(self, robot, fault, reference, x0):
-        self.robot, self.fault, self.reference, self.x0 = robot, fault, reference, x0
-
-    def __len__(self):
-        return int(np.shape(self.fault.lam)[0])
-
-    def take(self, n):
-        f = lambda t: jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], t)
-        return Batch(f(self.robot), f(self.fault), f(self.reference), f(self.x0))
+def sample(seed: int, n: int) -> Scenarios:
+    """n scenarios of the default ScenarioDistribution (numpy leaves)."""
+    return sample_scenarios(seed, n)
 
 
-def sample(seed: int, n: int):
-    """(Batch, Scenarios): n scenarios of the default ScenarioDistribution."""
-    sc = _sample_scenarios(seed, n)
-    return Batch(sc.robot, sc.fault, sc.reference, sc.x0), sc
+def head(scenarios: Scenarios, n: int) -> Scenarios:
+    """The first ``n`` scenarios."""
+    return scenarios.take(slice(0, int(n)))
 
 
-def scale_onsets(batch: Batch, t_final: float, nominal_horizon: float = 30.0) -> Batch:
+def scale_onsets(scenarios: Scenarios, t_final: float, nominal_horizon: float = 30.0) -> Scenarios:
     """Shrink fault onsets and ramps by t_final / nominal_horizon when the horizon is
     shorter than the distribution's 30 s, so that short (quick/smoke) runs still see the
     faults and a post-fault loss is not identically zero."""
     if t_final >= nominal_horizon:
-        return batch
+        return scenarios
     f = t_final / nominal_horizon
-    fault = dataclasses.replace(batch.fault, t_fault=np.asarray(batch.fault.t_fault) * f,
-                                ramp=np.asarray(batch.fault.ramp) * f)
-    return Batch(batch.robot, fault, batch.reference, batch.x0)
+    fault = dataclasses.replace(scenarios.fault, t_fault=np.asarray(scenarios.fault.t_fault) * f,
+                                ramp=np.asarray(scenarios.fault.ramp) * f)
+    return dataclasses.replace(scenarios, fault=fault)
 
 
-def scenarios_like(scenarios, batch: Batch):
-    """spacejax.sweep.Scenarios with the robot/fault/reference/x0 of ``batch``."""
-    return dataclasses.replace(scenarios, robot=batch.robot, fault=batch.fault,
-                               reference=batch.reference, x0=batch.x0)
-
-
-def to_baseline(batch: Batch) -> dict:
-    """The batch as baselines.scenario_arrays (NumPy, float64)."""
-    r = batch.robot
+def to_baseline(scenarios: Scenarios) -> dict:
+    """The scenarios as baselines.scenario_arrays (NumPy, float64); the baselines take no
+    per-scenario controller initial state (lam_hat0 / v0 must be None)."""
+    if scenarios.lam_hat0 is not None or scenarios.v0 is not None:
+        raise ValueError("scenarios.lam_hat0 / v0 are set: the NumPy baselines use the "
+                         "controller's own initial state (accepted: None)")
+    s = scenarios.numpy()
     return baselines.scenario_arrays(
-        {k: np.asarray(getattr(r, k)) for k in baselines.ROBOT_FIELDS},
-        (batch.fault.t_fault, batch.fault.lam, batch.fault.ramp),
-        (batch.reference.amplitude, batch.reference.omega, batch.reference.phase,
-         batch.reference.offset),
-        batch.x0.q, batch.x0.qd)
+        {k: np.asarray(getattr(s.robot, k)) for k in baselines.ROBOT_FIELDS},
+        (s.fault.t_fault, s.fault.lam, s.fault.ramp),
+        (s.reference.amplitude, s.reference.omega, s.reference.phase, s.reference.offset),
+        s.x0.q, s.x0.qd)
 
 
 def controller_to_baseline(c) -> dict:
@@ -132,6 +119,11 @@ def _as_dtype(tree, dtype):
     return jax.tree_util.tree_map(c, tree)
 
 
+def plant_args(scenarios: Scenarios, dtype):
+    """(robot, fault, reference, x0) of ``scenarios`` as JAX arrays, floats in ``dtype``."""
+    return _as_dtype((scenarios.robot, scenarios.fault, scenarios.reference, scenarios.x0), dtype)
+
+
 class Engine:
     """Metrics-only batched rollout of a fixed batch: ``engine()`` runs it once and returns
     the metrics as numpy arrays (after the computation finished).
@@ -143,26 +135,26 @@ class Engine:
     vmap: tracing + lowering + XLA compile durations from jax.monitoring).
     """
 
-    def __init__(self, batch: Batch, scenarios, controller, *, t_final, dt, dtype,
+    def __init__(self, scenarios: Scenarios, controller, *, t_final, dt, dtype,
                  devices=None, kind="auto"):
         self.kind = "sweep" if kind == "auto" else kind
-        self.n, self.dt, self.t_final = len(batch), dt, t_final
+        self.n, self.dt, self.t_final = len(scenarios), dt, t_final
         self.dtype = jnp.dtype(dtype)
         devs = jax.local_devices()
         self.devices = devs if devices is None else devs[:devices]
         if self.kind == "sweep":
-            if scenarios is None:
-                raise ValueError("the sweep engine needs spacejax.sweep.Scenarios")
-            self._call = lambda: _run_sweep(scenarios, controller, t_final=t_final, dt=dt,
-                                            chunk_size=self.n, devices=self.devices,
-                                            dtype=self.dtype.name)
+            self._call = lambda: run_sweep(scenarios, controller, t_final=t_final, dt=dt,
+                                           chunk_size=self.n, devices=self.devices,
+                                           dtype=self.dtype.name)
         elif self.kind == "vmap":
             if len(self.devices) != 1:
                 raise ValueError("the vmap engine runs on one device (use the sweep engine)")
+            if scenarios.lam_hat0 is not None or scenarios.v0 is not None:
+                raise ValueError("scenarios.lam_hat0 / v0 are set: the vmap engine uses the "
+                                 "controller's own initial state (accepted: None; or use the "
+                                 "sweep engine)")
             f = _vmapped(int(round(t_final / dt)), float(dt), self.dtype.name)
-            args = _as_dtype((controller, batch.robot, batch.fault, batch.reference,
-                              tuple(batch.x0)), self.dtype)
-            args = (*args[:4], type(batch.x0)(*args[4]))
+            args = (_as_dtype(controller, self.dtype), *plant_args(scenarios, self.dtype))
             self._call = lambda: f(*args)
         else:
             raise ValueError(f"engine kind = {kind!r} is invalid: must be auto, sweep or vmap")
@@ -204,17 +196,13 @@ def metrics_dict(m) -> dict:
 # gradient of a tuning-like loss
 # --------------------------------------------------------------------------------------
 
-def tuning_loss_fn(batch: Batch, *, t_final, dt, checkpoint=None, dtype=jnp.float64,
+def tuning_loss_fn(scenarios: Scenarios, *, t_final, dt, checkpoint=None, dtype=jnp.float64,
                    sign="tanh", sign_width=0.05):
     """Local stand-in loss (used when the tuning package has no loss):
     loss(log_gains (7,)) = mean over scenarios of the post-fault ITAE summed over joints,
     SMFTC with a smooth sign (the hard sign's gradient is zero almost everywhere)."""
     nominal = paper_robot()
-    args = jax.tree_util.tree_map(
-        lambda a: jnp.asarray(a, dtype) if np.issubdtype(np.asarray(a).dtype, np.floating) else a,
-        (batch.robot, batch.fault, batch.reference, tuple(batch.x0)))
-    robot, fault, reference, x0 = args
-    x0 = type(batch.x0)(*x0)
+    robot, fault, reference, x0 = plant_args(scenarios, dtype)
     base = smftc(sign=sign, sign_width=sign_width)
 
     def loss(log_g):
@@ -267,7 +255,7 @@ class LossProgram:
     shapes); ``summary(out)`` gives (loss value, gradient (n_params,) or None).
     """
 
-    def __init__(self, batch: Batch, *, mode, t_final, dt, checkpoint=None, dtype="float64",
+    def __init__(self, scenarios: Scenarios, *, mode, t_final, dt, checkpoint=None, dtype="float64",
                  source="auto"):
         if mode not in ("forward", "reverse", "forward_mode"):
             raise ValueError(f"mode = {mode!r} is invalid")
@@ -286,8 +274,7 @@ class LossProgram:
                                chunk=None, tau_limit=w.tau_limit)
             delta = np.array([DELTA_FLOOR, DELTA_FLOOR])
             theta0 = np.asarray(from_gains(None, delta).theta, float)
-            scen = _as_dtype((batch.robot, batch.fault, batch.reference, tuple(batch.x0)), dtype)
-            scen = (*scen[:3], type(batch.x0)(*scen[3]))
+            scen = plant_args(scenarios, dtype)
             rest = tuple(jnp.asarray(x, dtype) for x in (delta, 0.05, w.vector(), w.diverged))
             self.args = lambda shift=0.0: (jnp.asarray(theta0 + shift, dtype), scen, *rest)
             self.n_params = theta0.size
@@ -295,7 +282,7 @@ class LossProgram:
                                 f"width 0.05, {theta0.size} parameters")
         else:
             self.source = "local"
-            loss, p0 = tuning_loss_fn(batch, t_final=t_final, dt=dt,
+            loss, p0 = tuning_loss_fn(scenarios, t_final=t_final, dt=dt,
                                       checkpoint=checkpoint if mode == "reverse" else None, dtype=dtype)
             p0 = np.asarray(p0)
             self.fn = jax.jit({"forward": loss, "reverse": jax.value_and_grad(loss),

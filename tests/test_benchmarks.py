@@ -30,8 +30,8 @@ import pytest
 
 from benchmarks import baselines as bl
 from benchmarks import common as cm
-from spacejax import (FaultScenario, ctc, initial_state, paper_robot, simulate, sine_reference,
-                      smftc)
+from spacejax import (FaultScenario, Scenarios, ctc, initial_state, paper_robot, simulate,
+                      sine_reference, smftc)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -57,7 +57,8 @@ def _stack(xs):
 @pytest.fixture(scope="module")
 def scenarios():
     robots, faults, refs, x0s = _scenarios()
-    batch = cm.Batch(_stack(robots), _stack(faults), _stack(refs), _stack(x0s))
+    batch = Scenarios(robot=_stack(robots), fault=_stack(faults), reference=_stack(refs),
+                      x0=_stack(x0s))
     return (robots, faults, refs, x0s), cm.to_baseline(batch)
 
 
