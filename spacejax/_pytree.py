@@ -54,6 +54,12 @@ def is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def float_leaf(x):
+    """``x`` as a float numpy array, or unchanged when it is already a JAX value (array or
+    tracer): what the public constructors store in their leaves."""
+    return x if hasattr(x, "aval") else np.asarray(x, dtype=float)
+
+
 def check_field(owner: str, name: str, value, rule: str, ok) -> None:
     """Raise ValueError naming ``owner.name`` when ``ok(array)`` fails anywhere.
 

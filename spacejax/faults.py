@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ._pytree import check_field, pytree_dataclass, repr_with_units
+from ._pytree import check_field, float_leaf, pytree_dataclass, repr_with_units
 
 
 @pytree_dataclass
@@ -37,8 +37,7 @@ class FaultScenario:
 
 def step_fault(t_fault=(10.0, 15.0), lam=(0.3, 0.6), ramp=(0.0, 0.0)) -> FaultScenario:
     """Faults starting at ``t_fault`` leaving gains ``lam`` (abrupt unless ``ramp`` > 0)."""
-    arr = lambda x: np.asarray(x, dtype=float) if not hasattr(x, "aval") else x
-    return FaultScenario(t_fault=arr(t_fault), lam=arr(lam), ramp=arr(ramp))
+    return FaultScenario(t_fault=float_leaf(t_fault), lam=float_leaf(lam), ramp=float_leaf(ramp))
 
 
 def paper_fault() -> FaultScenario:

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._numerics import sincos
-from ._pytree import check_field, pytree_dataclass, repr_with_units
+from ._pytree import check_field, float_leaf, pytree_dataclass, repr_with_units
 
 
 @pytree_dataclass
@@ -35,8 +35,7 @@ class SineReference:
 
 def sine_reference(amplitude=(1.0, 1.0), omega=(0.2 * np.pi, 0.2 * np.pi),
                    phase=(0.0, 0.5 * np.pi), offset=(0.0, 0.0)) -> SineReference:
-    arr = lambda x: np.asarray(x, dtype=float) if not hasattr(x, "aval") else x
-    return SineReference(arr(amplitude), arr(omega), arr(phase), arr(offset))
+    return SineReference(float_leaf(amplitude), float_leaf(omega), float_leaf(phase), float_leaf(offset))
 
 
 def paper_reference() -> SineReference:

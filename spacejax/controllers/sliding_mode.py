@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import safe_sqrt_abs, smooth_sign
-from .._pytree import check_field, positive_finite, pytree_dataclass, repr_with_units
+from .._pytree import check_field, float_leaf, positive_finite, pytree_dataclass, repr_with_units
 from ..dynamics import inertia_coefficients, joint_trig
 from ..joint import dbar_hbar_entries, inv_sym2
 from .base import ControlInfo, Observation, RefSample
@@ -139,7 +139,6 @@ def smftc(gains: SMFTCGains | None = None, *, v0=DEFAULT_V0, lam_hat0=DEFAULT_LA
         raise ValueError(f"gains = {gains!r} is invalid: must be an SMFTCGains")
     if sign not in SIGNS:
         raise ValueError(f"sign = {sign!r} is invalid: must be one of {SIGNS}")
-    arr = lambda x: np.asarray(x, dtype=float) if not hasattr(x, "aval") else x
     check_field("smftc", "v0", v0, "finite", np.isfinite)
     check_field("smftc", "lam_hat0", lam_hat0, "finite and non-zero",
                 lambda a: np.isfinite(a) & (a != 0))
@@ -155,9 +154,9 @@ def smftc(gains: SMFTCGains | None = None, *, v0=DEFAULT_V0, lam_hat0=DEFAULT_LA
         check_field("smftc", "lam_bounds", lo, "lo > 0 and finite", lambda a: np.isfinite(a) & (a > 0))
         if all(not hasattr(x, "aval") for x in (lo, hi)) and not (np.isfinite(hi) and hi > lo):
             raise ValueError(f"lam_bounds = {tuple(lam_bounds)!r} is invalid: must have lo < hi, both finite")
-        lam_bounds = arr(lam_bounds)
-    return SMFTC(gains=gains, v0=arr(v0), lam_hat0=arr(lam_hat0), lam_bounds=lam_bounds,
-                 sign_width=arr(sign_width), sign=sign)
+        lam_bounds = float_leaf(lam_bounds)
+    return SMFTC(gains=gains, v0=float_leaf(v0), lam_hat0=float_leaf(lam_hat0),
+                 lam_bounds=lam_bounds, sign_width=float_leaf(sign_width), sign=sign)
 
 
 def with_initial_state(controller, lam_hat0=None, v0=None):
