@@ -93,9 +93,6 @@ def _controller_name(controller) -> str:
 _COMPILED: dict = {}
 
 
-_COMPILED: dict = {}
-
-
 def _compiled_sweep(mesh, args, *, n_steps, dt, window, lam_band, bounds):
     """AOT-compiled jit(shard_map(vmap(simulate))) for these argument shapes (cached)."""
     leaves, treedef = jax.tree_util.tree_flatten(args)
@@ -181,6 +178,7 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
     differently for other shapes: about 1e-16 relative in float64 and 1e-7 in float32 at
     first, which the hard-sign sliding mode can amplify over long runs, see docs/sweeps.md).
     """
+    # long by its docstring and argument checks; the chunk loop is _run_chunks
     if not isinstance(scenarios, Scenarios):
         raise ValueError(f"scenarios = {scenarios!r} is invalid: must be Scenarios")
     if isinstance(controller, str):
@@ -197,10 +195,7 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
     n_dev = len(devices)
     mesh = Mesh(np.array(devices), ("batch",))
     n = len(scenarios)
-    # at least 2 per device: XLA compiles a batch of one differently (last-bit changes)
-    per_dev = max(2, -(-min(int(chunk_size), n) // n_dev))
-    chunk = per_dev * n_dev
-    n_chunks = -(-n // chunk)
+    chunk, n_chunks = _chunking(n, chunk_size, n_dev)
 
     host = _cast_float(scenarios.numpy(), dtype)
     rep = NamedSharding(mesh, P())
@@ -221,24 +216,8 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
                                       dt=float(dt), window=window, lam_band=float(lam_band),
                                       bounds=tuple(float(b) for b in bounds))
     t_compiled = time.perf_counter()
-    outs = []
-    done = 0
-    pending = None
-    args = first
-    for c in range(n_chunks):
-        out = compiled(args[0], ctrl_d, nom_d)
-        nxt = chunk_args(c + 1) if c + 1 < n_chunks else None  # prepared while it runs
-        if pending is not None:
-            outs.append(_collect(*pending))
-            done += pending[1]
-            if bar:
-                bar(done, n, time.perf_counter() - t_compiled)
-        pending = (out, args[1])
-        args = nxt
-    outs.append(_collect(*pending))
-    done += pending[1]
-    if bar:
-        bar(done, n, time.perf_counter() - t_compiled)
+    outs = _run_chunks(lambda a: compiled(a, ctrl_d, nom_d), chunk_args, first, n_chunks,
+                       n, bar, t_compiled)
     t_end = time.perf_counter()
     metrics = Metrics(*[np.concatenate([o[i] for o in outs]) for i in range(len(Metrics._fields))])
     run_s = max(t_end - t_compiled, 1e-12)
@@ -250,6 +229,39 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
                   devices=[str(d) for d in devices], window=window, lam_band=float(lam_band),
                   bounds=[float(b) for b in bounds], success_tol=float(success_tol))
     return SweepResult(scenarios=scenarios.numpy(), metrics=metrics, timing=timing, config=config)
+
+
+def _chunking(n, chunk_size, n_dev):
+    """(scenarios per chunk, number of chunks): ``chunk_size`` capped at n, rounded up to a
+    multiple of the device count, at least 2 per device (XLA compiles a batch of one
+    differently: last-bit changes)."""
+    per_dev = max(2, -(-min(int(chunk_size), n) // n_dev))
+    chunk = per_dev * n_dev
+    return chunk, -(-n // chunk)
+
+
+def _run_chunks(call, chunk_args, first, n_chunks, n, bar, t_start):
+    """Outputs of ``call`` on every chunk (numpy, padding dropped), in order; chunk c + 1
+    is prepared (host slicing, device_put) while chunk c runs."""
+    outs = []
+    done = 0
+    pending = None
+    args = first
+    for c in range(n_chunks):
+        out = call(args[0])
+        nxt = chunk_args(c + 1) if c + 1 < n_chunks else None  # prepared while it runs
+        if pending is not None:
+            outs.append(_collect(*pending))
+            done += pending[1]
+            if bar:
+                bar(done, n, time.perf_counter() - t_start)
+        pending = (out, args[1])
+        args = nxt
+    outs.append(_collect(*pending))
+    done += pending[1]
+    if bar:
+        bar(done, n, time.perf_counter() - t_start)
+    return outs
 
 
 def _collect(out, n_real):
