@@ -213,8 +213,83 @@ def _check_out(out: Path, force: bool):
         raise ValueError(f"output directory {str(out)!r} is not empty (use --force to overwrite)")
 
 
+def _simulate_case(case, case_title, fault, lam_hat0, robot, gains, sim_kw, counter):
+    """(metrics rows, {label: Trajectory}) of the three controllers on one case, with a
+    progress line each; ``counter`` is [runs done, total]. The library's ValueErrors
+    propagate (after ending the progress line)."""
+    import jax
+
+    from ..controllers import ctc, smftc
+    from ..rollout import simulate
+
+    controllers = {
+        "smftc_projected": smftc(gains, v0=V0, lam_hat0=lam_hat0),
+        "smftc_literal": smftc(gains, v0=V0, lam_hat0=lam_hat0, lam_bounds=None),
+        "ctc": ctc(**CTC_GAINS),
+    }
+    rows, trajs = [], {}
+    for ckey, label, _ in CONTROLLERS:
+        counter[0] += 1
+        print(f"[{counter[0]}/{counter[1]}] {case_title}: {label} ...", end=" ", flush=True)
+        t0 = time.perf_counter()
+        try:
+            traj = simulate(robot, controllers[ckey], fault, **sim_kw)
+        except ValueError:
+            print(flush=True)  # end the progress line
+            raise
+        traj = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(traj))
+        dt_run = time.perf_counter() - t0
+        row = _row(case, ckey, label, traj, dt_run, ckey != "ctc",
+                   bool((np.asarray(fault.lam) < 1).any()))
+        lb = getattr(controllers[ckey], "lam_bounds", None)
+        row["lam_bounds"] = None if lb is None else [float(b) for b in np.ravel(lb)]
+        rows.append(row)
+        trajs[label] = traj
+        tf = f" at t = {row['t_fail']:.2f} s" if row["t_fail"] is not None else ""
+        print(f"{dt_run:.1f} s, status {row['status']}{tf}", flush=True)
+    return rows, trajs
+
+
+def _case_figures(case, case_title, fig_numbers, fault, trajs, bounds):
+    """[(file name, figure)] of one case: tracking, sliding manifold, fault estimate and
+    torque, each the analogue of the paper's figure number in ``fig_numbers``."""
+    from ..plots import plot_fault_estimate, plot_sliding, plot_torque, plot_tracking
+
+    nt, ns, ne = fig_numbers
+    proj, lit, ctc_lab = (lab for _, lab, _ in CONTROLLERS)
+    same = np.array_equal(trajs[proj].lam_hat, trajs[lit].lam_hat)
+    shown, styles = dict(trajs), dict(STYLES)
+    if same:  # the projection never acted: the literal law is the same run
+        both = f"{proj.split(' (')[0]} (projected = literal: bounds never active)"
+        shown = {both if k == proj else k: v for k, v in trajs.items() if k != lit}
+        styles[both] = STYLES[proj]
+        print(f"{PROG}: {case_title}: the literal law gives the same run as the "
+              "projected one (the bounds never act); figures show it once", flush=True)
+    estimators = {k: v for k, v in shown.items() if k != ctc_lab}
+    lit_diverged = lit in shown and trajs[lit].metrics.status != 0
+    tag = case.replace(".", "_")
+    return [
+        (f"fig{nt}_tracking_{tag}.png",
+         plot_tracking(shown, fault, styles=styles,
+                       title=f"Fig. {nt} analogue: joint tracking, {case_title}")),
+        (f"fig{ns}_sliding_{tag}.png",
+         plot_sliding(shown, fault, styles=styles,
+                      title=f"Fig. {ns} analogue: sliding manifold S, {case_title}")),
+        (f"fig{ne}_fault_estimate_{tag}.png",
+         plot_fault_estimate(estimators, fault, styles=styles, bounds=bounds,
+                             ylim=(-0.6, 2.6) if lit_diverged else None,
+                             title=f"Fig. {ne} analogue: gain fault and its estimate, "
+                                   f"{case_title}")),
+        (f"fig_torque_{tag}.png",
+         plot_torque(shown, fault, styles=styles,
+                     title=f"Commanded joint torques, {case_title}")),
+    ]
+
+
 def main(argv=None) -> int:
     """Entry point; returns the exit status (0 ok, 2 bad usage, 1 failure while writing)."""
+    # stays long: one linear script (validate, set XLA before JAX starts, simulate, draw,
+    # write) whose steps share the exit-status handling; the work is in the helpers above
     try:
         args = _parser().parse_args(argv)
     except UsageError as exc:
@@ -238,11 +313,9 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     from .. import faults as F
-    from ..controllers import ctc, paper_gains, smftc
+    from ..controllers import paper_gains
     from ..params import paper_robot
-    from ..plots import (plot_fault_estimate, plot_sliding, plot_torque, plot_tracking,
-                        save_figure)
-    from ..rollout import simulate
+    from ..plots import save_figure
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     decimate = math.gcd(n_steps, DECIMATE)
@@ -269,72 +342,25 @@ def main(argv=None) -> int:
 
     t_start = time.perf_counter()
     rows, written, trajs_by_case = [], [], {}
-    total = len(CASES) * len(CONTROLLERS)
-    i = 0
-    for case, case_title, fault_name, lam_hat0, _ in CASES:
-        fault = getattr(F, fault_name)()
-        controllers = {
-            "smftc_projected": smftc(gains, v0=V0, lam_hat0=lam_hat0),
-            "smftc_literal": smftc(gains, v0=V0, lam_hat0=lam_hat0, lam_bounds=None),
-            "ctc": ctc(**CTC_GAINS),
-        }
-        trajs = {}
-        for ckey, label, _ in CONTROLLERS:
-            i += 1
-            print(f"[{i}/{total}] {case_title}: {label} ...", end=" ", flush=True)
-            t0 = time.perf_counter()
-            try:
-                traj = simulate(robot, controllers[ckey], fault, t_final=args.t_final,
-                                dt=args.dt, decimate=decimate, window=window, dtype=dtype)
-            except ValueError as exc:  # the library's argument checks
-                print(flush=True)  # end the progress line
-                return _err(exc)
-            traj = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(traj))
-            dt_run = time.perf_counter() - t0
-            row = _row(case, ckey, label, traj, dt_run, ckey != "ctc",
-                       bool((np.asarray(fault.lam) < 1).any()))
-            lb = getattr(controllers[ckey], "lam_bounds", None)
-            row["lam_bounds"] = None if lb is None else [float(b) for b in np.ravel(lb)]
-            rows.append(row)
-            trajs[label] = traj
-            tf = f" at t = {row['t_fail']:.2f} s" if row["t_fail"] is not None else ""
-            print(f"{dt_run:.1f} s, status {row['status']}{tf}", flush=True)
-        trajs_by_case[case] = (fault, trajs)
+    counter = [0, len(CASES) * len(CONTROLLERS)]
+    sim_kw = dict(t_final=args.t_final, dt=args.dt, decimate=decimate, window=window, dtype=dtype)
+    try:
+        for case, case_title, fault_name, lam_hat0, _ in CASES:
+            fault = getattr(F, fault_name)()
+            case_rows, trajs = _simulate_case(case, case_title, fault, lam_hat0, robot, gains,
+                                              sim_kw, counter)
+            rows += case_rows
+            trajs_by_case[case] = (fault, trajs)
+    except ValueError as exc:  # the library's argument checks
+        return _err(exc)
 
     print(f"{PROG}: simulations done in {time.perf_counter() - t_start:.1f} s; drawing figures",
           flush=True)
     try:
-        for case, case_title, _, _, (nt, ns, ne) in CASES:
+        for case, case_title, _, _, fig_numbers in CASES:
             fault, trajs = trajs_by_case[case]
-            proj, lit, ctc_lab = (lab for _, lab, _ in CONTROLLERS)
-            same = np.array_equal(trajs[proj].lam_hat, trajs[lit].lam_hat)
-            shown, styles = dict(trajs), dict(STYLES)
-            if same:  # the projection never acted: the literal law is the same run
-                both = f"{proj.split(' (')[0]} (projected = literal: bounds never active)"
-                shown = {both if k == proj else k: v for k, v in trajs.items() if k != lit}
-                styles[both] = STYLES[proj]
-                print(f"{PROG}: {case_title}: the literal law gives the same run as the "
-                      "projected one (the bounds never act); figures show it once", flush=True)
-            estimators = {k: v for k, v in shown.items() if k != ctc_lab}
-            lit_diverged = lit in shown and trajs[lit].metrics.status != 0
-            tag = case.replace(".", "_")
-            figs = [
-                (f"fig{nt}_tracking_{tag}.png",
-                 plot_tracking(shown, fault, styles=styles,
-                               title=f"Fig. {nt} analogue: joint tracking, {case_title}")),
-                (f"fig{ns}_sliding_{tag}.png",
-                 plot_sliding(shown, fault, styles=styles,
-                              title=f"Fig. {ns} analogue: sliding manifold S, {case_title}")),
-                (f"fig{ne}_fault_estimate_{tag}.png",
-                 plot_fault_estimate(estimators, fault, styles=styles, bounds=default_bounds,
-                                     ylim=(-0.6, 2.6) if lit_diverged else None,
-                                     title=f"Fig. {ne} analogue: gain fault and its estimate, "
-                                           f"{case_title}")),
-                (f"fig_torque_{tag}.png",
-                 plot_torque(shown, fault, styles=styles,
-                             title=f"Commanded joint torques, {case_title}")),
-            ]
-            for name, fig in figs:
+            for name, fig in _case_figures(case, case_title, fig_numbers, fault, trajs,
+                                           default_bounds):
                 written.append(save_figure(fig, out / name))
         config["runtime_s"] = round(time.perf_counter() - t_start, 2)
         (out / "metrics.json").write_text(json.dumps(
