@@ -127,19 +127,26 @@ def resolve_gains(path) -> str:
     return os.fspath(path)
 
 
-def load_gains(path) -> SMFTCGains:
-    """SMFTCGains from a JSON file (the fields at the top level or under a "gains" key;
-    other keys, e.g. a tuner's history, are ignored), or from a shipped name ("default",
-    see :func:`resolve_gains`)."""
+def read_gains_document(path):
+    """The parsed JSON of a gains file or shipped name; ValueError naming the file if it
+    cannot be read or parsed."""
     path = resolve_gains(path)
     try:
         with open(path) as fh:
-            data = json.load(fh)
+            return json.load(fh)
     except OSError as e:
         raise ValueError(f"gains file {path!s}: cannot read ({e.strerror})") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"gains file {path!s}: not valid JSON ({e.msg} at line "
                          f"{e.lineno})") from None
+
+
+def load_gains(path) -> SMFTCGains:
+    """SMFTCGains from a JSON file (the fields at the top level or under a "gains" key;
+    other keys, e.g. a tuner's history, are ignored), or from a shipped name ("default",
+    see :func:`resolve_gains`)."""
+    path = resolve_gains(path)
+    data = read_gains_document(path)
     if isinstance(data, dict) and isinstance(data.get("gains"), dict):
         data = data["gains"]
     names = [f.name for f in dataclasses.fields(SMFTCGains)]

@@ -63,11 +63,6 @@ def shard_batch(f, mesh, in_specs, out_specs):
     return _shard_map(f, mesh=mesh, in_specs=in_specs, out_specs=out_specs, **_SHARD_MAP_CHECK)
 
 
-def _request_cpu_devices(n: int) -> str:
-    """Deprecated, kept for tuning/: ``xla.configure(cpu_devices=n)["cpu_devices"]``."""
-    return xla.configure(small_loops=False, reproducible=False, cpu_devices=n)["cpu_devices"]
-
-
 def make_controller(name: str, gains: SMFTCGains | None = None):
     """``"smftc"`` (projected lam_hat, the default), ``"smftc-literal"`` (eq. (20) as
     printed, lam_bounds=None) or ``"ctc"`` (computed torque, eq. (37))."""

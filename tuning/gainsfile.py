@@ -7,25 +7,18 @@ is a path.
 
 from __future__ import annotations
 
-import json
-
 import spacejax as sj
 
 from spacejax.io import SHIPPED_GAINS as SHIPPED
+from spacejax.io import read_gains_document
 from spacejax.io import resolve_gains as gains_path
 
 
 def load_document(name_or_path) -> dict:
-    path = gains_path(name_or_path)
-    try:
-        with open(path) as fh:
-            data = json.load(fh)
-    except OSError as e:
-        raise ValueError(f"gains file {path!s}: cannot read ({e.strerror})") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"gains file {path!s}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    """The whole JSON object of a gains file or shipped name."""
+    data = read_gains_document(name_or_path)
     if not isinstance(data, dict):
-        raise ValueError(f"gains file {path!s}: must hold a JSON object")
+        raise ValueError(f"gains file {gains_path(name_or_path)!s}: must hold a JSON object")
     return data
 
 

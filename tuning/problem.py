@@ -103,11 +103,13 @@ def statistics(terms, goals: Goals) -> dict:
     }
 
 
-def ratios(stats: dict, ref: dict) -> dict:
-    """Objective and constraint ratios of a candidate's statistics against the paper's."""
+def ratios(stats: dict, ref: dict, *, tau: str = "tau_tail") -> dict:
+    """Objective and constraint ratios of a candidate's statistics against the paper's;
+    the torque ratio is ``stats[tau]`` over the paper's p99 (``tau="tau_p99"``: the judged
+    p99 / p99 of the held-out table)."""
     r = lambda a, b: a / b if b > 0 and math.isfinite(b) else math.inf
     return {"itae": r(stats["itae"], ref["itae"]), "success": stats["success"],
-            "tau": r(stats["tau_tail"], ref["tau_p99"]),
+            "tau": r(stats[tau], ref["tau_p99"]),
             "chattering": r(stats["chattering"], ref["chattering"]),
             "lam": r(stats["lam"], ref["lam"])}
 

@@ -21,7 +21,7 @@ import spacejax as sj
 
 from .engine import RolloutSettings, population_metrics
 from .params import THETA_NAMES, constrain
-from .problem import Goals, goal_met, statistics
+from .problem import Goals, goal_met, ratios, statistics
 
 GAINS_FILE = "tuned_gains.json"
 REPORT_FILE = "report.md"
@@ -35,11 +35,7 @@ GOAL_TEXT = {"itae": ("mean post-fault ITAE", "<="), "success": ("success rate",
 
 def holdout_ratios(stats: dict, ref: dict) -> dict:
     """The judged ratios (p99 against p99) of held-out statistics against the paper's."""
-    r = lambda a, b: a / b if b > 0 and math.isfinite(b) else math.inf
-    return {"itae": r(stats["itae"], ref["itae"]), "success": stats["success"],
-            "tau": r(stats["tau_p99"], ref["tau_p99"]),
-            "chattering": r(stats["chattering"], ref["chattering"]),
-            "lam": r(stats["lam"], ref["lam"])}
+    return ratios(stats, ref, tau="tau_p99")
 
 
 def validate(theta, delta, config, *, batch=None, devices=None, with_ctc=True, log=None):
