@@ -401,20 +401,14 @@ def _render_compile(cp) -> list:
 
 
 def _tuning_rows(r) -> list:
-    rows = []
-    for meth in ("gradient", "cmaes"):
-        m_ = r.get(meth)
-        if isinstance(m_, dict) and m_.get("heldout_loss"):
-            last = lambda k: (m_.get(k) or [None])[-1] if isinstance(m_.get(k), list) else m_.get(k)
-            rows.append([meth, last("rollouts"), last("wall_s"), m_["heldout_loss"][0],
-                         last("heldout_loss"), last("heldout_loss_smooth"),
-                         ", ".join(f"{k} {m_[k]}" for k in ("batch", "popsize", "generations", "mode")
-                                   if k in m_)])
-    return rows
+    """One row per method of ``tuning.compare_methods``' summary."""
+    return [[m, f"{x['median_itae']:.3g}", f"{x['min_itae']:.3g}", f"{x['max_itae']:.3g}",
+             f"{x['all_goals_met']}/{x['n']}", f"{x['median_wall_s']:.1f}"]
+            for m, x in (r.get("summary") or {}).items()]
 
 
 def _render_tuning(tu) -> list:
-    L = ["## 5. Tuning: CMA-ES vs gradient descent", ""]
+    L = ["## 5. Tuning: the search methods on equal budgets", ""]
     if tu.get("ok") is False and not tu.get("available"):
         return L + [f"failed: {tu.get('error')}", ""]
     if not tu.get("available"):
@@ -425,10 +419,10 @@ def _render_tuning(tu) -> list:
     rows = _tuning_rows(r)
     if not rows:
         return L + ["```", json.dumps(tu.get("result"), indent=1)[:3000], "```", ""]
-    L += _table(["method", "rollouts", "wall [s] (as reported)", "held-out loss, start",
-                 "held-out loss, end", "held-out loss (smooth sign), end", "settings"], rows)
-    L += ["", f"(budget {r.get('budget_rollouts')} rollouts, {r.get('heldout_n')} held-out "
-          "scenarios; full result in the JSON file)", ""]
+    L += _table(["method", "held-out ITAE ratio, median", "min", "max", "runs meeting all goals",
+                 "median search wall [s]"], rows)
+    L += ["", f"(budget {r.get('budget')} rollouts per run, seeds {r.get('seeds')}, "
+          f"{(r.get('holdout') or {}).get('n')} held-out scenarios; full result in the JSON file)", ""]
     return L
 
 

@@ -202,6 +202,6 @@ def test_smoke_gradient_compile_and_tuning_sections(tmp_path):
     tu = res["tuning"]
     assert tu.get("available") is not None or tu.get("ok") is False
     if tu.get("available"):
-        assert "| gradient |" in cp.stdout or "```" in cp.stdout
+        assert "| gradient |" in cp.stdout and "| cmaes |" in cp.stdout, cp.stdout[-3000:]
     if tuning_errors:  # reported, not silently accepted (the tuning package is separate)
         pytest.skip(f"benchmark tuning section failed: {tuning_errors}")

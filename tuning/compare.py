@@ -11,6 +11,7 @@ meet all five goals, and the wall time. ``python -m benchmarks.run --only tuning
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 
 import numpy as np
@@ -18,6 +19,8 @@ import numpy as np
 from . import search
 from .config import TuneConfig, quick_config
 from .engine import RolloutSettings, population_metrics
+from .gainsfile import load_document
+from .params import THETA_NAMES
 from .problem import Goals, goal_met, statistics
 from .report import holdout_ratios
 
@@ -38,11 +41,12 @@ def _median(xs):
 
 
 def compare_methods(profile: str = "quick", *, seeds=None, methods=None, log=None,
-                    devices=None, partial=None, **config_over) -> dict:
+                    devices=None, partial=None, from_runs=None, **config_over) -> dict:
     """Run each method on each seed with one budget; JSON-able summary (see module doc).
 
     ``partial``: a JSON path rewritten after every run with the training results so far
-    (long comparisons keep what they did if interrupted)."""
+    (long comparisons keep what they did if interrupted). ``from_runs``: ``{method: [out
+    directories of python -m tuning.optimize]}`` scored alongside instead of re-run."""
     from .tuner import Tuner, sample_batch
     from .params import from_gains
     import spacejax as sj
@@ -56,6 +60,20 @@ def compare_methods(profile: str = "quick", *, seeds=None, methods=None, log=Non
     base = quick_config if profile == "smoke" else TuneConfig
     runs = {m: [] for m in methods}
     results = []
+    for m, dirs in (from_runs or {}).items():
+        # results of earlier runs of the same settings (e.g. the default runs, whose CMA-ES
+        # is exactly this comparison's: same training set, budget and arithmetic)
+        runs.setdefault(m, [])
+        for d in dirs:
+            doc = load_document(os.path.join(d, "tuned_gains.json"))
+            theta = np.array([doc["theta"][n] for n in THETA_NAMES])
+            tr = doc["training"]
+            res = search.SearchResult(theta=theta, ratios=tr["ratios"],
+                                      key=(0 if tr["feasible"] else 1, 0.0), history=[],
+                                      spent=tr["spent_rollouts"],
+                                      wall_s=doc["timing"]["search_s"], finalists=[])
+            results.append((m, doc["seeds"]["train"], theta,
+                            np.asarray(doc["constraint"]["delta"]), res, res.wall_s))
     for seed in seeds:
         cfg = base(seed=seed, **{**prof["config"], **config_over})
         tuner = Tuner(cfg, log=log, devices=devices)

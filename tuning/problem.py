@@ -5,7 +5,7 @@ gains on the *same* scenarios (common random numbers), the problem is::
 
     minimise    f(theta) = mean ITAE_post(theta) / mean ITAE_post(paper)
     subject to  success(theta)                      >= success_min      (default 0.995)
-                tau_stat(theta) / tau_p99(paper)    <= tau_max          (default 1.2)
+                tau_stat(theta) / tau_stat(paper)   <= tau_max          (default 1.2)
                 chattering(theta) / chattering(paper) <= chattering_max (default 1.5)
                 lam_error(theta) / lam_error(paper) <= lam_max          (default 1.5)
 
@@ -14,7 +14,8 @@ did not diverge, chattering over all runs, success = not diverged and last-windo
 below 1e-2 rad). The 99th percentile of max|tau| has no useful gradient and jumps from one
 scenario to another; the constraint uses its conditional value at risk instead,
 ``tau_stat`` = mean of the top ``tau_tail`` share (default 2 %) of max|tau| (at least
-3 scenarios), which is >= the 98th percentile and moves smoothly with the tail.
+3 scenarios), for the candidate and for the paper's gains alike (so the paper's gains sit
+at exactly 1), which moves smoothly with the tail.
 
 The training limits are the goals tightened by ``margin`` (default 10 % of each ratio
 limit), so that a candidate that is feasible on the training scenarios keeps some slack on
@@ -104,12 +105,12 @@ def statistics(terms, goals: Goals) -> dict:
 
 
 def ratios(stats: dict, ref: dict, *, tau: str = "tau_tail") -> dict:
-    """Objective and constraint ratios of a candidate's statistics against the paper's;
-    the torque ratio is ``stats[tau]`` over the paper's p99 (``tau="tau_p99"``: the judged
-    p99 / p99 of the held-out table)."""
+    """Objective and constraint ratios of a candidate's statistics against the paper's on
+    the same scenarios; the torque ratio compares the same statistic of both (``"tau_tail"``
+    in training, ``"tau_p99"`` for the judged held-out table)."""
     r = lambda a, b: a / b if b > 0 and math.isfinite(b) else math.inf
     return {"itae": r(stats["itae"], ref["itae"]), "success": stats["success"],
-            "tau": r(stats[tau], ref["tau_p99"]),
+            "tau": r(stats[tau], ref[tau]),
             "chattering": r(stats["chattering"], ref["chattering"]),
             "lam": r(stats["lam"], ref["lam"])}
 

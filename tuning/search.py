@@ -10,8 +10,10 @@ deterministic (a wall-clock budget would make the result depend on the machine's
 
 Methods (each ``step(ctx)`` spends some budget and returns the candidates it scored):
 
-* :class:`CMAES`: CMA-ES (the ``cmaes`` package) on the feasibility-first ranking; it
-  only uses ranks, so the true-sign statistics serve directly.
+* :class:`CMAES`: CMA-ES (the ``cmaes`` package) with epsilon-constrained ranks: a
+  violation below a tolerance that shrinks to 0 over the first 60 % of the budget counts
+  as feasible, so the objective steers the search while the constraints tighten; it only
+  uses ranks, so the true-sign statistics serve directly.
 * :class:`RandomSearch`: Gaussian samples around the start (the floor).
 * :class:`GradientAL`: an augmented Lagrangian whose multipliers follow the true-sign
   constraint values, minimised by Adam; values are true-sign, slopes come from the tanh
@@ -34,7 +36,7 @@ import numpy as np
 
 from .engine import TERMS, RolloutSettings, population_grads, population_metrics
 from .params import N_THETA
-from .problem import Goals, SUCCESS_TOL, rank_key, ratios, statistics, tail_mean
+from .problem import Goals, SUCCESS_TOL, rank_key, ratios, statistics, tail_mean, violation
 
 #: cost of one tanh-Jacobian rollout in true-sign rollouts (measured: docs/tuning.md)
 GRAD_COST = 25.0
@@ -118,17 +120,28 @@ class Candidate:
 
 
 class CMAES:
-    """CMA-ES on the feasibility-first ranks (``sigma0`` in theta units: log-gains, logits)."""
+    """CMA-ES on epsilon-constrained ranks (``sigma0`` in theta units: log-gains, logits)."""
 
     name = "cmaes"
 
-    def __init__(self, theta0, *, sigma0=0.3, population=10, seed=0):
+    def __init__(self, theta0, *, sigma0=0.3, population=10, seed=0, budget=None,
+                 eps_share=0.6):
         from cmaes import CMA
 
         self.opt = CMA(mean=np.asarray(theta0, float).copy(), sigma=sigma0,
                        population_size=population, seed=seed)
         self.gen = 0
         self.means = []
+        self.budget, self.eps_share, self.eps0 = budget, eps_share, None
+
+    def epsilon(self, spent: float) -> float:
+        """Violation tolerated as feasible (epsilon-constrained ranking): the first
+        generation's median violation, shrinking quadratically to 0 at ``eps_share`` of the
+        budget; 0 without a budget (plain feasibility-first)."""
+        if not self.budget or not self.eps0:
+            return 0.0
+        f = max(0.0, 1.0 - spent / (self.eps_share * self.budget))
+        return self.eps0 * f * f
 
     def center(self):
         return np.asarray(self.opt.mean, float)
@@ -153,7 +166,12 @@ class CMAES:
         xs = np.stack([self.opt.ask() for _ in range(self.opt.population_size)])
         terms = ctx.values(xs, part)
         scored = [ctx.score(t, part) for t in terms]
-        order = sorted(range(len(xs)), key=lambda i: scored[i][1])
+        viol = [violation(r, ctx.goals) for r, _ in scored]
+        if self.eps0 is None:  # the first generation sets the starting tolerance
+            finite = [v for v in viol if math.isfinite(v)]
+            self.eps0 = float(np.median(finite)) if finite else 0.0
+        eps = self.epsilon(ctx.spent)
+        order = sorted(range(len(xs)), key=lambda i: _eps_key(scored[i][0], viol[i], eps))
         rank = np.empty(len(xs))
         rank[order] = np.arange(len(xs))
         self.opt.tell([(xs[i], float(rank[i])) for i in range(len(xs))])
@@ -161,6 +179,13 @@ class CMAES:
         self.gen += 1
         return [Candidate(xs[i], scored[i][0], scored[i][1], ctx.spent, self.name, part)
                 for i in range(len(xs))]
+
+
+def _eps_key(rat: dict, v: float, eps: float) -> tuple:
+    """Feasibility-first with violations up to ``eps`` counted as feasible."""
+    if v <= eps:
+        return (0, rat["itae"] if math.isfinite(rat["itae"]) else math.inf)
+    return (1, v)
 
 
 class RandomSearch:
@@ -212,8 +237,8 @@ def batch_gradients(val, jac, ref: dict, goals: Goals) -> dict:
     tau = v[:, _I["max_tau"]]
     k = min(len(tau), max(3, int(math.ceil(goals.tau_tail * len(tau)))))
     top = np.argsort(tau)[-k:]
-    out["tau"] = (tail_mean(tau, goals.tau_tail) / ref["tau_p99"] / lim["tau"] - 1.0,
-                  J[top, _I["max_tau"]].mean(axis=0) / ref["tau_p99"] / lim["tau"])
+    out["tau"] = (tail_mean(tau, goals.tau_tail) / ref["tau_tail"] / lim["tau"] - 1.0,
+                  J[top, _I["max_tau"]].mean(axis=0) / ref["tau_tail"] / lim["tau"])
     out["chattering"] = (v[:, _I["chattering"]].mean() / ref["chattering"] / lim["chattering"] - 1.0,
                          J[:, _I["chattering"]].mean(axis=0) / ref["chattering"] / lim["chattering"])
     out["lam"] = (v[:, _I["lam_error"]].mean() / ref["lam"] / lim["lam"] - 1.0,
@@ -291,7 +316,8 @@ class Hybrid:
 
     def __init__(self, theta0, *, budget, split=0.6, sigma0=0.3, population=10, seed=0,
                  lr=0.03, mu=10.0):
-        self.cma = CMAES(theta0, sigma0=sigma0, population=population, seed=seed)
+        self.cma = CMAES(theta0, sigma0=sigma0, population=population, seed=seed,
+                         budget=split * budget)
         self.switch = split * budget
         self.grad = None
         self.best = None
@@ -323,7 +349,7 @@ class Hybrid:
 def make_method(name: str, theta0, *, budget: float, population: int, seed: int, **kw):
     """A search method by name (see :data:`METHODS`)."""
     if name == "cmaes":
-        return CMAES(theta0, population=population, seed=seed, **kw)
+        return CMAES(theta0, population=population, seed=seed, budget=budget, **kw)
     if name == "random":
         return RandomSearch(theta0, population=population, seed=seed, **kw)
     if name == "gradient":
