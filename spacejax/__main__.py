@@ -16,7 +16,7 @@ COMMANDS = (
     ("python -m spacejax.sweep --out DIR", "spacejax.sweep",
      "Monte-Carlo fault sweep of a controller: scenarios.csv, summary.json, figures"),
     ("python -m tuning.optimize --out DIR", "tuning.optimize",
-     "gradient-based SMFTC gain tuning: tuned_gains.json, report.md, figures"),
+     "constrained SMFTC gain tuning (CMA-ES): tuned_gains.json, report.md, figures"),
 )
 
 DOCS = (
