@@ -247,11 +247,9 @@ def test_numpy_baseline_agrees_beyond_the_window():
 
     controller, fault, _ = CASES["at_sample"]
     x0 = sj.initial_state(ROBOT)
-    batch = cm.Batch(
-        jax.tree_util.tree_map(lambda a: np.asarray(a)[None], ROBOT),
-        jax.tree_util.tree_map(lambda a: np.asarray(a)[None], fault),
-        jax.tree_util.tree_map(lambda a: np.asarray(a)[None], sj.paper_reference()),
-        jax.tree_util.tree_map(lambda a: np.asarray(a)[None], x0))
+    one = lambda tree: jax.tree_util.tree_map(lambda a: np.asarray(a)[None], tree)
+    batch = sj.Scenarios(robot=one(ROBOT), fault=one(fault), reference=one(sj.paper_reference()),
+                         x0=sj.PlantState(*one(tuple(x0))))
     sc_np = cm.to_baseline(batch)
     got = bl.rollout_vectorised(sc_np, cm.controller_to_baseline(controller),
                                 cm.model_to_baseline(), t_final=T_FINAL, dt=DT)
