@@ -402,17 +402,24 @@ def select(ctx: Context, candidates: list, extra, n_final: int) -> tuple:
 
 
 def run(method, ctx: Context, budget: float, *, n_final: int | None = None,
-        progress=None) -> SearchResult:
-    """Step ``method`` until ``budget`` rollouts are spent, then :func:`select`."""
+        progress=None, candidates: list | None = None, after_step=None) -> SearchResult:
+    """Step ``method`` until ``budget`` rollouts are spent, then :func:`select`.
+
+    ``candidates``: the list the scored candidates are appended to (a resumed run passes the
+    restored one). ``after_step()`` runs after every step (the tuner checkpoints there),
+    before ``progress(spent, budget, best, elapsed_s)``.
+    """
     t0 = time.perf_counter()
-    cands: list[Candidate] = []
-    best = None
+    cands = [] if candidates is None else candidates
+    best = min(cands, key=lambda c: c.key) if cands else None
     while ctx.spent < budget:
         out = method.step(ctx)
         cands += out
         for c in out:
             if best is None or c.key < best.key:
                 best = c
+        if after_step:
+            after_step()
         if progress:
             progress(ctx.spent, budget, best, time.perf_counter() - t0)
     n_final = ctx.population if n_final is None else n_final

@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 import spacejax as sj
+from spacejax.io import atomic_write
 
 from . import search
 from .config import DELTA_SEED_OFFSET, TuneConfig
@@ -34,13 +35,6 @@ def sample_batch(config: TuneConfig, seed: int, n: int):
 
 class CheckpointError(ValueError):
     """A checkpoint file that cannot be read back (the message names it)."""
-
-
-def _atomic_write(path, data: bytes):
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
 
 
 class Tuner:
@@ -114,7 +108,11 @@ class Tuner:
         blob = pickle.dumps({"method": self.method, "spent": self.ctx.spent,
                              "candidates": self.candidates, "delta_info": self.delta_info,
                              "timing": self.timing})
-        _atomic_write(os.path.join(self.out, self.STATE), blob)
+        def write(tmp):
+            with open(tmp, "wb") as fh:
+                fh.write(blob)
+
+        atomic_write(os.path.join(self.out, self.STATE), write)
 
     def load(self):
         """Restore the search state of ``out`` (after :meth:`setup`)."""
@@ -134,29 +132,23 @@ class Tuner:
 
     # -- the loop -------------------------------------------------------------------------
     def run(self, progress=None):
-        """Step the method until the budget is spent (checkpoint after every step), then
-        select the result on the whole training set."""
+        """:func:`tuning.search.run` to the budget, checkpointing after every step."""
         c = self.config
-        t0 = time.perf_counter()
-        best = min(self.candidates, key=lambda x: x.key) if self.candidates else None
-        while self.ctx.spent < c.budget:
-            out = self.method.step(self.ctx)
-            self.candidates += out
-            for cand in out:
-                if best is None or cand.key < best.key:
-                    best = cand
-            self.timing["search_s"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
+        last = [time.perf_counter()]
+
+        def after_step():
+            now = time.perf_counter()
+            self.timing["search_s"] += now - last[0]
+            last[0] = now
             self.save()
-            if progress:
-                progress(self.ctx.spent, c.budget, best, self.timing["search_s"])
-        t1 = time.perf_counter()
-        theta, rat, key, finalists = search.select(self.ctx, self.candidates,
-                                                   self.method.finalists(c.population),
-                                                   c.population)
-        self.timing["select_s"] = time.perf_counter() - t1
-        self.result = {"theta": theta, "ratios": rat, "feasible": key[0] == 0,
-                       "finalists": finalists}
+
+        shown = None if progress is None else (
+            lambda spent, budget, best, _: progress(spent, budget, best, self.timing["search_s"]))
+        res = search.run(self.method, self.ctx, c.budget, n_final=c.population,
+                         candidates=self.candidates, after_step=after_step, progress=shown)
+        self.timing["select_s"] = time.perf_counter() - last[0]
+        self.result = {"theta": res.theta, "ratios": res.ratios, "feasible": res.key[0] == 0,
+                       "finalists": res.finalists}
         return self.result
 
     def history(self) -> list:
