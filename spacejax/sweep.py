@@ -1,14 +1,17 @@
-"""Monte-Carlo fault sweeps: chunked and sharded batch rollouts of :class:`Scenarios`,
-their per-scenario metrics (:class:`SweepResult`), worst cases and re-simulation.
+"""Monte-Carlo fault sweeps: batch rollouts of :class:`Scenarios` in fixed-shape blocks on
+every local device, their per-scenario metrics (:class:`SweepResult`), worst cases and
+re-simulation.
 
-* :func:`run_sweep` evaluates the scenarios in fixed-shape chunks with
-  ``jit(shard_map(vmap(simulate(..., metrics_only=True))))`` over all local devices; it
-  compiles once per chunk shape and device memory does not grow with N or the horizon. A
+* :func:`run_sweep` evaluates the scenarios in blocks of ``chunk_size`` with one
+  single-device ``jit(vmap(simulate(..., metrics_only=True)))`` per device
+  (:mod:`spacejax.blocks`); it compiles once per block shape and device memory does not
+  grow with N or the horizon. A
   scenario's own SMFTC initial state (``Scenarios.lam_hat0`` / ``v0``) is applied inside the
   vmap.
 * :func:`resimulate` gives full trajectories of chosen scenarios (e.g. the worst).
 * :func:`shard_batch` is the ``shard_map`` of the installed JAX with its replication
-  check off, for other batch code (the tuner) that splits a batch over devices.
+  check off, for batch code that wants a mesh (the sweep and the tuner no longer do: a
+  ``shard_map`` program has other last bits than the single-device one).
 
 Scenario distributions are in :mod:`spacejax.scenarios`, envelopes in
 :mod:`spacejax.envelope`, figures in :mod:`spacejax.plots` and the command line in
@@ -26,9 +29,9 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from . import xla
+from .blocks import MIN_BLOCK, compile_for, iter_blocks, n_blocks, take_block
 from .controllers import CTC, SMFTC, SMFTCGains, ctc, smftc, with_initial_state
 from .io import load_gains, write_csv
 from .metrics import OK, STATUS_NAMES, SUCCESS_TOL, SUMMARY_KEYS, Metrics
@@ -47,7 +50,7 @@ except AttributeError:  # pragma: no cover - older JAX
 __all__ = [
     "ScenarioDistribution", "Scenarios", "sample_scenarios", "make_controller", "CONTROLLERS",
     "run_sweep", "SweepResult", "envelope_grid", "EnvelopeGrid", "resimulate", "load_gains",
-    "SUCCESS_TOL", "shard_batch", "main",
+    "SUCCESS_TOL", "shard_batch", "main", "SweepInterrupted", "ShortSweepWarning",
 ]
 
 CONTROLLERS = ("smftc", "smftc-literal", "ctc")
@@ -88,17 +91,18 @@ def _controller_name(controller) -> str:
 _COMPILED: dict = {}
 
 
-def _compiled_sweep(mesh, args, *, n_steps, dt, window, lam_band, bounds):
-    """AOT-compiled jit(shard_map(vmap(simulate))) for these argument shapes (cached)."""
+def _compiled_sweep(devices, args, *, n_steps, dt, window, lam_band, bounds):
+    """``{device: compiled}``: jit(vmap(simulate)) for these argument shapes, compiled
+    ahead of time once per device (cached); args = (controller, nominal, one block)."""
     leaves, treedef = jax.tree_util.tree_flatten(args)
-    key = (tuple(d.id for d in mesh.devices.flat), treedef,
+    key = (tuple(d.id for d in devices), treedef,
            tuple((np.shape(x), str(x.dtype)) for x in leaves), n_steps, dt, window, lam_band,
            bounds)
     hit = _COMPILED.get(key)
     if hit is not None:
         return hit, False
     t_final = n_steps * dt
-    dtype = args[0].x0.q.dtype
+    dtype = args[2].x0.q.dtype
 
     def one(sc, controller, nominal):
         controller = with_initial_state(controller, sc.lam_hat0, sc.v0)  # per scenario
@@ -106,13 +110,40 @@ def _compiled_sweep(mesh, args, *, n_steps, dt, window, lam_band, bounds):
                         x0=sc.x0, model=nominal, metrics_only=True, window=window,
                         lam_band=lam_band, bounds=bounds, dtype=dtype)
 
-    def local(sc, controller, nominal):
+    def local(controller, nominal, sc):
         return jax.vmap(one, in_axes=(0, None, None))(sc, controller, nominal)
 
-    f = shard_batch(local, mesh, in_specs=(P("batch"), P(), P()), out_specs=P("batch"))
-    compiled = jax.jit(f).lower(*args).compile()
+    compiled = compile_for(jax.jit(local), args, devices)
     _COMPILED[key] = compiled
     return compiled, True
+
+
+class ShortSweepWarning(UserWarning):
+    """Most fault onsets fall at or after the horizon (see :func:`run_sweep`)."""
+
+
+class SweepInterrupted(Exception):
+    """``run_sweep(should_stop=...)`` stopped after ``done`` of ``n`` scenarios."""
+
+    def __init__(self, done: int, n: int):
+        super().__init__(f"sweep stopped after {done} of {n} scenarios")
+        self.done, self.n = done, n
+
+
+def _warn_short(scenarios: Scenarios, t_final: float) -> None:
+    """Warn when most scenarios have a fault that starts at or after t_final: a sweep too
+    short for its faults (their post-fault metrics then cover no fault)."""
+    t = np.asarray(scenarios.fault.t_fault, float)
+    lam = np.asarray(scenarios.fault.lam, float)
+    faulty = lam < 1.0
+    late = np.any(faulty & (t >= float(t_final)), axis=-1)
+    if faulty.any() and late.mean() > 0.5:
+        import warnings
+
+        warnings.warn(f"{int(late.sum())} of {len(late)} scenarios have a fault onset at or after "
+                      f"t_final = {float(t_final):g} s: those faults never act within the run "
+                      f"(lengthen t_final or move the onsets earlier)", ShortSweepWarning,
+                      stacklevel=3)
 
 
 def _cast_float(tree, dtype):
@@ -148,7 +179,8 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
               dt: float = 1e-3, chunk_size: int = 256, nominal: RobotParams | None = None,
               progress: bool | Callable = False, devices=None, dtype=None,
               window: float | None = None, lam_band: float = 0.1,
-              bounds=(math.pi, 100.0, 1e6), success_tol: float = SUCCESS_TOL) -> "SweepResult":
+              bounds=(math.pi, 100.0, 1e6), success_tol: float = SUCCESS_TOL,
+              store=None, should_stop: Callable | None = None) -> "SweepResult":
     """Closed-loop metrics of every scenario.
 
     Args:
@@ -156,24 +188,28 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
       controller: an :func:`~spacejax.smftc` / :func:`~spacejax.ctc` object or a name in
         ``CONTROLLERS``.
       t_final, dt: horizon and step [s] (as in :func:`~spacejax.simulate`).
-      chunk_size: scenarios per compiled call; capped at N, then rounded up to a multiple of
-        the device count with at least 2 per device. The last chunk is padded (with copies
-        of the last scenario) and the padding dropped, so one compilation serves all chunks.
+      chunk_size: scenarios per single-device call (a block, :mod:`spacejax.blocks`);
+        capped at N, at least 2. The last block is padded (with copies of its last
+        scenario) and the padding dropped, so one compilation per device serves all blocks;
+        a free device takes the next block.
       nominal: the model the controller believes (default paper_robot()); the plant is each
         scenario's robot.
       progress: True for a progress line on stderr, or ``callback(done, total, elapsed_s)``.
-      devices: devices to shard each chunk over (default ``jax.local_devices()``).
+      devices: devices to run the blocks on (default ``jax.local_devices()``).
       dtype: float dtype of the rollouts (default: float64 with x64, else float32).
       window, lam_band, bounds: passed to simulate().
       success_tol: success = status ok and max over joints of rms_error_last < success_tol.
+      store: a :class:`spacejax.store.ChunkStore`: every finished block is written there as
+        it completes, and the blocks it already holds (a resumed sweep) are read, not run.
+      should_stop: called after every block; when it returns True the sweep stops there
+        and raises :class:`SweepInterrupted` (what is done is in ``store``).
 
-    Results do not depend on ``chunk_size`` or on the number of devices: bit for bit with
-    FMA-free code (:data:`REPRODUCIBLE_XLA_FLAG`, the CLI's default on x86); with XLA's
-    default code generation, to rounding (XLA and LLVM contract a * b + c into FMAs
-    differently for other shapes: about 1e-16 relative in float64 and 1e-7 in float32 at
-    first, which the hard-sign sliding mode can amplify over long runs, see docs/sweeps.md).
+    Results do not depend on ``chunk_size`` or on the number of devices, bit for bit, with
+    XLA's default (FMA) code generation: every block runs through the same single-device
+    program (a ``shard_map`` over a mesh compiled another program, with other last bits,
+    which the hard-sign sliding mode amplifies over long runs; see docs/sweeps.md).
     """
-    # long by its docstring and argument checks; the chunk loop is _run_chunks
+    # long by its docstring and argument checks; the block loop is spacejax.blocks
     if not isinstance(scenarios, Scenarios):
         raise ValueError(f"scenarios = {scenarios!r} is invalid: must be Scenarios")
     if isinstance(controller, str):
@@ -188,33 +224,35 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
         raise ValueError(f"dtype = {dtype!r} is invalid: must be a float dtype")
     devices = list(jax.local_devices() if devices is None else devices)
     n_dev = len(devices)
-    mesh = Mesh(np.array(devices), ("batch",))
     n = len(scenarios)
-    chunk, n_chunks = _chunking(n, chunk_size, n_dev)
+    chunk = max(MIN_BLOCK, min(int(chunk_size), n))
+    n_chunks = n_blocks(n, chunk)
 
     host = _cast_float(scenarios.numpy(), dtype)
-    rep = NamedSharding(mesh, P())
-    bat = NamedSharding(mesh, P("batch"))
-    ctrl_d = jax.device_put(_cast_float(controller, dtype), rep)
-    nom_d = jax.device_put(_cast_float(nominal, dtype), rep)
-
-    def chunk_args(c):
-        lo, hi = c * chunk, min((c + 1) * chunk, n)
-        idx = np.arange(lo, lo + chunk)
-        idx = np.minimum(idx, hi - 1)  # pad with the last real scenario
-        return jax.device_put(host.take(idx), bat), hi - lo
-
+    shared = (_cast_float(controller, dtype), _cast_float(nominal, dtype))
     bar = _Bar() if progress is True else (progress if callable(progress) else None)
+    _warn_short(scenarios, t_final)
     t0 = time.perf_counter()
-    first = chunk_args(0)
-    compiled, fresh = _compiled_sweep(mesh, (first[0], ctrl_d, nom_d), n_steps=n_steps,
-                                      dt=float(dt), window=window, lam_band=float(lam_band),
+    compiled, fresh = _compiled_sweep(devices, shared + (take_block(host, 0, chunk, n)[0],),
+                                      n_steps=n_steps, dt=float(dt), window=window,
+                                      lam_band=float(lam_band),
                                       bounds=tuple(float(b) for b in bounds))
     t_compiled = time.perf_counter()
-    outs = _run_chunks(lambda a: compiled(a, ctrl_d, nom_d), chunk_args, first, n_chunks,
-                       n, bar, t_compiled)
-    t_end = time.perf_counter()
+    start = store.done if store is not None else 0
+    outs = [store.read(k) for k in range(start)]
+    done = sum(len(o.status) for o in outs)
+    for k, real, out in iter_blocks(compiled, host, n, block=chunk, devices=devices,
+                                    shared=shared, start=start):
+        if store is not None:
+            store.write(k, out)
+        outs.append(out)
+        done += real
+        if bar:
+            bar(done, n, time.perf_counter() - t_compiled)
+        if should_stop is not None and done < n and should_stop():
+            raise SweepInterrupted(done, n)
     metrics = Metrics(*[np.concatenate([o[i] for o in outs]) for i in range(len(Metrics._fields))])
+    t_end = time.perf_counter()
     run_s = max(t_end - t_compiled, 1e-12)
     timing = dict(compile_s=t_compiled - t0, run_s=run_s, total_s=t_end - t0, n_compiles=int(fresh),
                   n_steps=n_steps, scenarios_per_s=n / run_s,
@@ -224,43 +262,6 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
                   devices=[str(d) for d in devices], window=window, lam_band=float(lam_band),
                   bounds=[float(b) for b in bounds], success_tol=float(success_tol))
     return SweepResult(scenarios=scenarios.numpy(), metrics=metrics, timing=timing, config=config)
-
-
-def _chunking(n, chunk_size, n_dev):
-    """(scenarios per chunk, number of chunks): ``chunk_size`` capped at n, rounded up to a
-    multiple of the device count, at least 2 per device (XLA compiles a batch of one
-    differently: last-bit changes)."""
-    per_dev = max(2, -(-min(int(chunk_size), n) // n_dev))
-    chunk = per_dev * n_dev
-    return chunk, -(-n // chunk)
-
-
-def _run_chunks(call, chunk_args, first, n_chunks, n, bar, t_start):
-    """Outputs of ``call`` on every chunk (numpy, padding dropped), in order; chunk c + 1
-    is prepared (host slicing, device_put) while chunk c runs."""
-    outs = []
-    done = 0
-    pending = None
-    args = first
-    for c in range(n_chunks):
-        out = call(args[0])
-        nxt = chunk_args(c + 1) if c + 1 < n_chunks else None  # prepared while it runs
-        if pending is not None:
-            outs.append(_collect(*pending))
-            done += pending[1]
-            if bar:
-                bar(done, n, time.perf_counter() - t_start)
-        pending = (out, args[1])
-        args = nxt
-    outs.append(_collect(*pending))
-    done += pending[1]
-    if bar:
-        bar(done, n, time.perf_counter() - t_start)
-    return outs
-
-
-def _collect(out, n_real):
-    return [np.asarray(a)[:n_real] for a in out]
 
 
 def _scalar(a):
@@ -424,4 +425,6 @@ def __getattr__(name):  # old import paths: spacejax.sweep.envelope_grid, figure
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from .cli.common import run_main
+
+    sys.exit(run_main("python -m spacejax.sweep", main))

@@ -181,24 +181,18 @@ _TWO_DEVICES = textwrap.dedent("""
 
 def test_device_count_does_not_change_results(result, tmp_path):
     out = tmp_path / "two.npz"
-    # FMA-free code (the CLI's default on x86): results are then bit-for-bit the same
-    fma_free = platform.machine().lower() in ("x86_64", "amd64")
+    # XLA's default code generation (FMA on): every block runs through the same
+    # single-device program, so the results are bit-for-bit the same (spacejax.blocks)
     flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    if fma_free:
-        flags += " " + sw.REPRODUCIBLE_XLA_FLAG
     env = {**os.environ, "XLA_FLAGS": flags.strip(), "JAX_PLATFORMS": "cpu"}
     p = subprocess.run([sys.executable, "-c", _TWO_DEVICES, str(out)], env=env, cwd=ROOT,
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
     r = np.load(out)
     for name in sj.Metrics._fields:
-        if fma_free:
-            np.testing.assert_array_equal(r["two_" + name], r["one_" + name], err_msg=name)
-            np.testing.assert_array_equal(r["two_" + name], r["small_" + name], err_msg=name)
-        else:
-            np.testing.assert_allclose(r["two_" + name], r["one_" + name], rtol=1e-12,
-                                       atol=1e-12, err_msg=name)
-        # and against this process (1 device, default code generation)
+        np.testing.assert_array_equal(r["two_" + name], r["one_" + name], err_msg=name)
+        np.testing.assert_array_equal(r["two_" + name], r["small_" + name], err_msg=name)
+        # and against this process (1 device, its own XLA flags)
         np.testing.assert_allclose(r["two_" + name], np.asarray(getattr(result.metrics, name)),
                                    rtol=1e-12, atol=1e-12, err_msg=name)
 
@@ -461,3 +455,123 @@ def test_cli_lam_hat0_flag_is_validated(tmp_path, capsys):
     rc = sw.main(["--lam-hat0", "1.0", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--lam-hat0" in err[0]
+
+
+# ------------------------------------------------------------ streamed, resumable sweeps
+
+_STREAM = ["--n", "160", "--t-final", "20", "--chunk-size", "8", "--worst", "0",
+           "--onset-min", "0.5", "--onset-max", "2", "--cpu-devices", "1"]
+
+
+def _sweep_proc(out, *extra, wait=True):
+    cmd = [sys.executable, "-m", "spacejax.sweep", *_STREAM, "--out", str(out), *extra]
+    if wait:
+        return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+@pytest.mark.slow
+def test_interrupted_and_resumed_sweep_equals_an_uninterrupted_one(tmp_path):
+    """SIGINT mid-run: exit 130, one line, partial summary with counts, the finished chunks
+    kept; --resume then gives scenarios.csv and scenarios.npz byte for byte equal to an
+    uninterrupted sweep."""
+    import signal
+    import time as _time
+
+    whole = _sweep_proc(tmp_path / "whole", "--quiet")
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    cut = tmp_path / "cut"
+    p = _sweep_proc(cut, "--quiet", wait=False)
+    chunks = cut / "chunks"
+    t0 = _time.monotonic()
+    while _time.monotonic() - t0 < 600:
+        if chunks.is_dir() and sum(f.startswith("chunk_") for f in os.listdir(chunks)) >= 1:
+            break
+        _time.sleep(0.01)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=600)
+    if p.returncode == 0:  # finished before the signal landed: nothing to test on this run
+        pytest.skip("the sweep ended before SIGINT arrived")
+    assert p.returncode == 130, err[-2000:]
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "interrupted" in lines[0] and "--resume" in lines[0], err
+    s = json.loads((cut / "summary.json").read_text())
+    assert s["partial"] is True and 0 < s["done"] < s["n"] == 160
+    assert not (cut / "scenarios.csv").exists()
+    r = _sweep_proc(cut, "--quiet", "--resume")
+    assert r.returncode == 0, r.stderr[-2000:]
+    for f in ("scenarios.csv", "scenarios.npz"):
+        assert (cut / f).read_bytes() == (tmp_path / "whole" / f).read_bytes(), f
+    s = json.loads((cut / "summary.json").read_text())
+    assert s["partial"] is False and s["resumed_chunks"] >= 1
+
+
+def test_resume_refuses_a_missing_other_or_corrupt_store(tmp_path, capsys):
+    base = ["--n", "6", "--t-final", "0.2", "--chunk-size", "2", "--worst", "0", "--quiet",
+            "--onset-min", "0.05", "--onset-max", "0.1"]
+    out = tmp_path / "o"
+    assert sw.main(base + ["--out", str(tmp_path / "none"), "--resume"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds no interrupted sweep" in err[0]
+    assert sw.main(base + ["--out", str(out)]) == 0
+    capsys.readouterr()
+    rc = sw.main(base[:1] + ["7"] + base[2:] + ["--out", str(out), "--resume"])  # other --n
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "another sweep" in err[0] and "n" in err[0]
+    (out / "chunks" / "chunk_000001.npz").write_bytes(b"broken")
+    rc = sw.main(base + ["--out", str(out), "--resume"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "chunk_000001.npz is unreadable" in err[0]
+
+
+def test_force_removes_only_this_commands_outputs(tmp_path, capsys):
+    out = tmp_path / "o"
+    base = ["--n", "4", "--t-final", "0.2", "--chunk-size", "2", "--quiet", "--out", str(out)]
+    assert sw.main(base + ["--worst", "1"]) == 0
+    assert (out / "worst.png").exists() and (out / "worst_trajectories.npz").exists()
+    (out / "mine.txt").write_text("keep")
+    assert sw.main(base + ["--worst", "0", "--force"]) == 0
+    capsys.readouterr()
+    left = set(os.listdir(out))
+    assert "mine.txt" in left and "worst.png" not in left and "worst_trajectories.npz" not in left
+    s = json.loads((out / "summary.json").read_text())
+    assert "scenarios.csv" in s["outputs"] and "worst.png" not in s["outputs"]
+
+
+@pytest.mark.parametrize("argv", [["--out", "/proc/spacejax-test/o"], ["--cpu-devices", "4096"],
+                                  ["--resume", "--force"]])
+def test_unusable_out_or_devices_get_one_line_before_any_work(argv, tmp_path, capsys):
+    if "--out" not in argv:
+        argv = argv + ["--out", str(tmp_path / "o")]
+    rc = sw.main(["--n", "2", "--t-final", "0.2"] + argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "Traceback" not in err[0], err
+
+
+def test_run_sweep_stops_when_asked_and_the_store_holds_what_is_done(tmp_path):
+    from spacejax.store import ChunkStore
+
+    sc = sw.sample_scenarios(3, 7, sw.ScenarioDistribution(onset_min=0.1, onset_max=0.3))
+    store = ChunkStore(tmp_path / "c", {"what": "test"})
+    calls = []
+    with pytest.raises(sw.SweepInterrupted) as e:
+        sw.run_sweep(sc, t_final=0.4, dt=4e-3, chunk_size=2, store=store,
+                     should_stop=lambda: calls.append(1) or len(calls) >= 2)
+    assert e.value.done == 4 and e.value.n == 7 and store.done == 2
+    again = ChunkStore(tmp_path / "c", {"what": "test"}, resume=True)
+    assert again.done == 2
+    resumed = sw.run_sweep(sc, t_final=0.4, dt=4e-3, chunk_size=2, store=again)
+    whole = sw.run_sweep(sc, t_final=0.4, dt=4e-3, chunk_size=2)
+    for a, b in zip(resumed.metrics, whole.metrics):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="another sweep"):
+        ChunkStore(tmp_path / "c", {"what": "other"}, resume=True)
+    with pytest.raises(ValueError, match="--resume"):
+        ChunkStore(tmp_path / "c", {"what": "test"})
+
+
+def test_short_sweep_warns_that_faults_fall_beyond_the_horizon():
+    sc = sw.sample_scenarios(0, 8)  # onsets 5-20 s
+    with pytest.warns(sw.ShortSweepWarning, match="t_final = 1 s"):
+        sw.run_sweep(sc, t_final=1.0, dt=4e-3, chunk_size=8)

@@ -124,6 +124,36 @@ def test_xi_comes_only_from_model_mismatch():
     assert np.max(np.abs(xi_mis)) > 1e-3 and np.all(np.isfinite(xi_mis))
 
 
+def test_batched_delta_estimate_is_the_max_of_xi_along_one_by_one_trajectories():
+    """estimate_delta (batched trajectories, padded last batch) against xi_series on the
+    trajectories of resimulate, scenario by scenario; and the floor."""
+    import tuning.delta as td
+    from spacejax.sweep import resimulate
+
+    dist = ScenarioDistribution(onset_min=0.3, onset_max=1.0, m_rel=(0.0, 0.0, 0.3),
+                                J_rel=(0.0, 0.0, 0.3), lam_hat0_min=0.5, lam_hat0_max=1.5,
+                                v0_max=0.2)
+    sc = sample_scenarios(4, 5, dist)
+    ctrl = sj.smftc(sj.paper_gains())
+    old = td.BATCH
+    td.BATCH = 2  # 3 calls, the last one padded
+    try:
+        est = td.estimate_delta(sc, ctrl, t_final=2.0, dt=2e-3, decimate=5, floor=0.0)
+    finally:
+        td.BATCH = old
+    mx = np.zeros(2)
+    for i, tr in enumerate(resimulate(sc, np.arange(5), ctrl, t_final=2.0, dt=2e-3, decimate=5)):
+        plant = jax.tree_util.tree_map(lambda a: np.asarray(a)[i], sc.robot)
+        xi = np.asarray(xi_series(plant, sj.paper_robot(), tr.q, tr.qd,
+                                  np.asarray(tr.lam) * np.asarray(tr.tau)))
+        mx = np.maximum(mx, np.abs(xi).max(axis=0))
+    assert est.n_scenarios == 5 and est.n_samples == 5 * 200
+    np.testing.assert_allclose(est.max_abs_xi, mx, rtol=1e-6)
+    assert (mx > 1e-3).all()  # payload mismatch: xi is not zero
+    floored = td.estimate_delta(sc.take([0]), ctrl, t_final=2.0, dt=2e-3, floor=10.0)
+    np.testing.assert_array_equal(floored.delta, [10.0, 10.0])
+
+
 # --------------------------------------------------------------------------- loss and gradients
 
 @pytest.mark.parametrize("mode", ["fwd", "rev"])

@@ -13,7 +13,7 @@ import os
 import sys
 import time
 
-from spacejax.cli.common import error_line
+from spacejax.cli.common import check_cpu_devices, check_out, error_line
 
 PROG = "python -m tuning.optimize"
 CONFIG_FILE = "config.json"
@@ -195,23 +195,6 @@ def _outputs():
     return (CONFIG_FILE, HISTORY_FILE, Tuner.STATE, GAINS_FILE, REPORT_FILE, *FIGURES.values())
 
 
-def check_out(out: str, *, force: bool, resume: bool):
-    """Refuse an --out that cannot be used, before any work."""
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise ValueError(f"--out {out}: exists and is not a directory")
-    if not resume and os.path.isdir(out) and os.listdir(out) and not force:
-        raise ValueError(f"--out {out}: directory exists and is not empty (use --force to "
-                         f"overwrite this command's outputs or --resume to continue)")
-    try:
-        os.makedirs(out, exist_ok=True)
-        probe = os.path.join(out, f".write-test-{os.getpid()}")
-        with open(probe, "w"):
-            pass
-        os.remove(probe)
-    except OSError as e:
-        raise ValueError(f"--out {out}: cannot write there ({e.strerror})") from None
-
-
 def main(argv=None) -> int:
     """CLI entry point; returns the exit status (2 for bad options, 130 on Ctrl-C)."""
     try:
@@ -219,14 +202,10 @@ def main(argv=None) -> int:
         if a.resume and a.force:
             raise ValueError("--resume and --force exclude each other")
         config = resume_config(a) if a.resume else build_config(a)
-        if a.cpu_devices is not None and a.cpu_devices < 1:
-            raise ValueError(f"--cpu-devices {a.cpu_devices} is invalid: must be >= 1")
         from spacejax import xla
 
         cores = xla.cpu_count()
-        if a.cpu_devices is not None and a.cpu_devices > cores:
-            raise ValueError(f"--cpu-devices {a.cpu_devices} is invalid: this process may use "
-                             f"{cores} cores (more host devices than cores only adds overhead)")
+        check_cpu_devices(a.cpu_devices, cores)
         check_out(a.out, force=a.force, resume=a.resume)
     except ValueError as e:  # spacejax.cli.common.UsageError included
         print(error_line(PROG, e), file=sys.stderr)
@@ -234,9 +213,10 @@ def main(argv=None) -> int:
     except SystemExit as e:  # --help
         return int(e.code or 0)
     n_dev = a.cpu_devices or cores
-    # before JAX starts: one function per rollout loop, FMA-free code (the result is then
-    # independent of the device count and of the batch layout), one host device per core
-    notes = xla.configure(small_loops=True, reproducible=True,
+    # before JAX starts: one function per rollout loop, one host device per core; XLA's
+    # default (FMA) code: the fixed-shape blocks of spacejax.blocks make the result
+    # independent of the device count without FMA-free code
+    notes = xla.configure(small_loops=True, reproducible=False,
                           cpu_devices=n_dev if n_dev > 1 else None)
     return _run(a, config, notes)
 

@@ -85,7 +85,7 @@ def compare_methods(profile: str = "quick", *, seeds=None, methods=None, log=Non
             tuner.config = method
             tuner.method = tuner._make_method(ctx.theta0)
             t0 = time.perf_counter()
-            res = search.run(tuner.method, ctx, cfg.budget)
+            res = search.run(tuner.method, ctx, cfg.budget, n_final=cfg.finalists)
             wall = time.perf_counter() - t0
             log(f"seed {seed} {m}: training ITAE {res.ratios['itae']:.3f} "
                 f"feasible {res.key[0] == 0} in {wall:.0f} s")

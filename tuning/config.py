@@ -33,6 +33,11 @@ LAM_HAT0_RANGE = (0.5, 1.5)
 #: training limits = goals x (1 - MARGIN): the held-out p99 of max|tau| measured up to
 #: ~0.15 above the training tail mean (docs/tuning.md)
 MARGIN = 0.15
+#: margins of the chattering and lam_hat error limits: their held-out ratios came out within
+#: 0.1 below the training ones (docs/tuning.md)
+SOFT_MARGIN = 0.05
+#: training counts a success below (1 - SUCCESS_MARGIN) x 1e-2 rad of last-window RMS error
+SUCCESS_MARGIN = 0.3
 V0_MAX = 0.2
 
 
@@ -56,6 +61,8 @@ class TuneConfig:
         ``tuning.search.GRAD_COST``). population: candidates per CMA-ES generation /
         random-search batch. minibatch: scenarios per generation or gradient step.
         train_set: training scenarios (a multiple of minibatch), cycled in minibatches.
+      finalists: best candidates (by minibatch rank) re-scored on the whole training set at
+        the end, with as many of the method's own points (CMA-ES means).
       sigma0: CMA-ES initial step in theta units (log-gains). lr, mu: GradientAL's Adam
         rate and penalty. split: share of the budget the hybrid gives to CMA-ES.
       t_final, dt: horizon and step [s]. dtype: training rollout dtype (validation is
@@ -69,10 +76,11 @@ class TuneConfig:
     """
 
     method: str = "cmaes"
-    budget: int = 44800
+    budget: int = 56320
     population: int = 10
     minibatch: int = 128
-    train_set: int = 256
+    train_set: int = 512
+    finalists: int = 5
     sigma0: float = 0.5
     lr: float = 0.05
     mu: float = 10.0
@@ -83,12 +91,14 @@ class TuneConfig:
     seed: int = 0
     holdout_seed: int | None = None
     holdout: int = 1000
-    goals: dict = dataclasses.field(default_factory=lambda: Goals(margin=MARGIN).to_dict())
+    goals: dict = dataclasses.field(default_factory=lambda: Goals(
+        margin=MARGIN, chattering_margin=SOFT_MARGIN, lam_margin=SOFT_MARGIN,
+        success_margin=SUCCESS_MARGIN).to_dict())
     dist: dict = dataclasses.field(default_factory=lambda: dict(TRAIN_DIST))
     lam_hat0_range: tuple = LAM_HAT0_RANGE
     v0_max: float = V0_MAX
     delta: list | None = None
-    delta_scenarios: int = 4
+    delta_scenarios: int = 64
     lam_bounds: tuple = (0.1, 2.0)
 
     def __post_init__(self):
@@ -106,6 +116,7 @@ class TuneConfig:
         _int("population", self.population, 2)
         _int("minibatch", self.minibatch, 4)
         _int("train_set", self.train_set, 4)
+        _int("finalists", self.finalists, 1)
         _int("holdout", self.holdout, 0)
         _int("delta_scenarios", self.delta_scenarios, 1)
         for name in ("seed", "holdout_seed"):

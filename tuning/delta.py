@@ -33,6 +33,7 @@ dynamics in the paper's analysis, which assumes an exact Dbar.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -64,7 +65,32 @@ def xi_series(plant: sj.RobotParams, nominal: sj.RobotParams, q, qd, tau_applied
     return jax.vmap(one)(jnp.asarray(q), jnp.asarray(qd), jnp.asarray(tau_applied))
 
 
-_xi_series = jax.jit(xi_series)
+#: scenarios per batched trajectory call of estimate_delta
+BATCH = 16
+_xi_batch = jax.jit(jax.vmap(xi_series, in_axes=(0, None, 0, 0, 0)))
+
+
+def _cast(tree, dtype):
+    """Float leaves of a pytree as ``dtype`` (numpy); other leaves unchanged."""
+    def c(a):
+        a = np.asarray(a)
+        return a.astype(dtype) if np.issubdtype(a.dtype, np.floating) else a
+
+    return jax.tree_util.tree_map(c, tree)
+
+
+@functools.partial(jax.jit, static_argnames=("t_final", "dt", "decimate"))
+def _trajectories(host, controller, nominal, *, t_final, dt, decimate):
+    """Decimated trajectories of a numpy Scenarios batch (leading batch axis), each scenario
+    with its own controller initial state; one vmapped simulate()."""
+    from spacejax.controllers import with_initial_state
+
+    def one(s):
+        ctrl = with_initial_state(controller, s.lam_hat0, s.v0)
+        return sj.simulate(s.robot, ctrl, s.fault, s.reference, t_final=t_final, dt=dt,
+                           x0=s.x0, model=nominal, decimate=decimate, dtype=s.x0.q.dtype)
+
+    return jax.vmap(one)(host)
 
 
 class DeltaEstimate(NamedTuple):
@@ -92,32 +118,29 @@ def estimate_delta(scenarios, controller, *, nominal: sj.RobotParams | None = No
     """delta_i = max(floor, max over scenarios and samples of |xi_i|).
 
     Args:
-      scenarios: a ``spacejax.sweep.Scenarios`` batch (a few are enough; each is simulated
-        with a full trajectory, one by one).
+      scenarios: a ``spacejax.Scenarios`` batch (simulated with full trajectories, in
+        batches of :data:`BATCH`).
       controller: the controller driving the rollouts (e.g. ``smftc(paper_gains())``).
       nominal: the controller's model (default paper_robot()).
       decimate: evaluate xi at every ``decimate``-th sample.
     """
     nominal = sj.paper_robot() if nominal is None else nominal
-    from spacejax.sweep import resimulate
-
     n = len(scenarios)
     n_steps = round(t_final / dt)
     dec = decimate if n_steps % decimate == 0 else 1
-    trajs = resimulate(scenarios, np.arange(n), controller, t_final=t_final, dt=dt,
-                       nominal=nominal, decimate=dec, dtype=dtype)
+    dtype = np.dtype(jnp.result_type(float) if dtype is None else dtype)
+    size = min(BATCH, n)  # every call has this many scenarios (the last one padded)
+    ctrl, nom = _cast(controller, dtype), _cast(nominal, dtype)
     all_xi = []
-    for i, tr in enumerate(trajs):
-        plant = jax.tree_util.tree_map(lambda a: np.asarray(a)[i], scenarios.robot)
-        t = np.asarray(tr.t)
-        keep = t < float(tr.t_fail)
-        if not keep.any():
-            continue
+    for lo in range(0, n, size):  # trajectories in batches (memory ~ size x samples)
+        real = min(size, n - lo)
+        host = _cast(scenarios.take(np.minimum(np.arange(lo, lo + size), n - 1)).numpy(), dtype)
+        tr = _trajectories(host, ctrl, nom, t_final=float(t_final), dt=float(dt), decimate=dec)
         applied = np.asarray(tr.lam) * np.asarray(tr.tau)
-        xi = np.asarray(_xi_series(plant, nominal, np.asarray(tr.q)[keep],
-                                   np.asarray(tr.qd)[keep], applied[keep]))
-        xi = xi[np.all(np.isfinite(xi), axis=1)]
-        all_xi.append(xi)
+        xi = np.asarray(_xi_batch(host.robot, nom, tr.q, tr.qd, applied.astype(dtype)))[:real]
+        keep = (np.asarray(tr.t) < np.asarray(tr.t_fail)[:, None])[:real]  # before divergence
+        xi = xi[keep]
+        all_xi.append(xi[np.all(np.isfinite(xi), axis=1)])
     xi = np.concatenate(all_xi) if all_xi else np.zeros((0, 2))
     mx = np.abs(xi).max(axis=0) if xi.size else np.zeros(2)
     p99 = np.percentile(np.abs(xi), 99, axis=0) if xi.size else np.zeros(2)

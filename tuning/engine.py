@@ -2,11 +2,15 @@
 
 The tuner scores a whole population (CMA-ES generation, random-search batch, or one
 gradient iterate) at once: the P x N (candidate, scenario) pairs are flattened into one
-batch axis, sharded over the local devices (``shard_map``, like ``spacejax.run_sweep``) and
-vmapped over :func:`spacejax.simulate` with ``metrics_only=True``. Every scenario carries
+batch axis, cut into fixed-shape blocks run on every local device (:mod:`spacejax.blocks`,
+like ``spacejax.run_sweep``) and vmapped over :func:`spacejax.simulate` with ``metrics_only=True``. Every scenario carries
 its own controller initial state (lam_hat0, v0), (``Scenarios.lam_hat0``, ``Scenarios.v0``),
-so training covers what the user does not know about the estimator's start. The gains are arguments, not constants: one compilation
-serves every candidate of a run (the shape P x N is fixed per run).
+so training covers what the user does not know about the estimator's start. The gains are
+arguments, not constants: one compilation per device serves every candidate of a run.
+
+The P x N pairs run in blocks of :data:`BLOCK` lanes through one single-device program
+(:mod:`spacejax.blocks`), spread over the host devices: the terms do not depend on the
+number of devices, bit for bit, with XLA's default (FMA) code generation.
 
 :func:`population_metrics` uses the true sign (what is judged); :func:`population_grads`
 returns the per-scenario metric values under the *true* sign together with their
@@ -20,16 +24,17 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec as P
 
 import spacejax as sj
+from spacejax.blocks import MIN_BLOCK, run_blocks
 from spacejax.controllers import DEFAULT_LAM_HAT0, DEFAULT_V0
-from spacejax.sweep import shard_batch
 
 from .params import N_THETA, to_gains
 
 #: per-scenario metric terms returned by the engine (joints summed unless noted)
 TERMS = ("itae", "chattering", "max_tau", "lam_error", "rms_last", "diverged")
+#: lanes (candidate x scenario pairs) per single-device call
+BLOCK = 128
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,8 +70,8 @@ def _one(settings: RolloutSettings, sign: str, nominal):
 _CACHE: dict = {}
 
 
-def _compiled(settings: RolloutSettings, kind: str, n_total: int, n_dev: int):
-    key = (settings, kind, n_total, n_dev)
+def _compiled(settings: RolloutSettings, kind: str):
+    key = (settings, kind)
     if key in _CACHE:
         return _CACHE[key]
     nominal = jax.tree_util.tree_map(lambda a: jnp.asarray(a, settings.dtype), sj.paper_robot())
@@ -79,13 +84,8 @@ def _compiled(settings: RolloutSettings, kind: str, n_total: int, n_dev: int):
             val = hard(theta, delta, *sc)
             jac = jax.jacfwd(lambda th: smooth(th, delta, *sc))(theta)
             return val, jac
-    f = jax.vmap(one, in_axes=(0, None, 0, 0, 0, 0, 0, 0))
-    devices = jax.local_devices()[:n_dev]
-    if n_dev > 1:
-        mesh = Mesh(np.array(devices), ("b",))
-        b = P("b")
-        f = shard_batch(f, mesh, (b, P(), b, b, b, b, b, b), b)
-    fn = jax.jit(f)
+    vm = jax.vmap(one, in_axes=(0, None, 0, 0, 0, 0, 0, 0))
+    fn = jax.jit(lambda delta, lanes: vm(lanes[0], delta, *lanes[1:]))
     _CACHE[key] = fn
     return fn
 
@@ -110,14 +110,19 @@ def _flat_args(thetas, scen, dtype):
     return th, sc
 
 
-def _devices_for(n_total: int, cpu_devices: int | None) -> int:
-    n_dev = len(jax.local_devices()) if cpu_devices is None else int(cpu_devices)
-    n_dev = max(1, min(n_dev, len(jax.local_devices())))
-    # every device gets the same number of pairs, at least 2 (XLA compiles a batch of one
-    # differently, which changes the last bits)
-    while n_dev > 1 and (n_total % n_dev or n_total // n_dev < 2):
-        n_dev -= 1
-    return n_dev
+def _devices(cpu_devices: int | None) -> list:
+    devs = jax.local_devices()
+    n_dev = len(devs) if cpu_devices is None else max(1, min(int(cpu_devices), len(devs)))
+    return devs[:n_dev]
+
+
+def _run(kind, thetas, batch, delta, settings, devices):
+    dt = np.dtype(settings.dtype)
+    th, sc = _flat_args(thetas, batch, dt)
+    m = th.shape[0]
+    block = min(BLOCK, max(MIN_BLOCK, m))  # a function of the call's size, not of the devices
+    return run_blocks(_compiled(settings, kind), (th,) + tuple(sc), m, block=block,
+                      devices=_devices(devices), shared=(np.asarray(delta, dt),))
 
 
 def population_metrics(thetas, batch, delta, settings: RolloutSettings, *,
@@ -126,11 +131,7 @@ def population_metrics(thetas, batch, delta, settings: RolloutSettings, *,
     thetas = np.atleast_2d(np.asarray(thetas, float))
     if thetas.shape[1] != N_THETA:
         raise ValueError(f"thetas has shape {thetas.shape}: must be (P, {N_THETA})")
-    dt = np.dtype(settings.dtype)
-    th, sc = _flat_args(thetas, batch, dt)
-    n_dev = _devices_for(th.shape[0], devices)
-    fn = _compiled(settings, "value", th.shape[0], n_dev)
-    out = np.asarray(fn(th, np.asarray(delta, dt), *sc), float)
+    out = np.asarray(_run("value", thetas, batch, delta, settings, devices), float)
     return out.reshape(thetas.shape[0], len(batch), len(TERMS))
 
 
@@ -139,11 +140,7 @@ def population_grads(thetas, batch, delta, settings: RolloutSettings, *,
     """True-sign terms (P, N, 6) and the Jacobians (P, N, 6, 8) of the terms of the rollout
     with ``sign`` ("tanh" by default; "ste" for the straight-through sign)."""
     thetas = np.atleast_2d(np.asarray(thetas, float))
-    dt = np.dtype(settings.dtype)
-    th, sc = _flat_args(thetas, batch, dt)
-    n_dev = _devices_for(th.shape[0], devices)
-    fn = _compiled(settings, f"grad:{sign}", th.shape[0], n_dev)
-    val, jac = fn(th, np.asarray(delta, dt), *sc)
+    val, jac = _run(f"grad:{sign}", thetas, batch, delta, settings, devices)
     p, n = thetas.shape[0], len(batch)
     return (np.asarray(val, float).reshape(p, n, len(TERMS)),
             np.asarray(jac, float).reshape(p, n, len(TERMS), N_THETA))

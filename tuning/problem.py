@@ -17,9 +17,10 @@ scenario to another; the constraint uses its conditional value at risk instead,
 3 scenarios), for the candidate and for the paper's gains alike (so the paper's gains sit
 at exactly 1), which moves smoothly with the tail.
 
-The training limits are the goals tightened by ``margin`` (default 10 % of each ratio
-limit), so that a candidate that is feasible on the training scenarios keeps some slack on
-scenarios it never saw. :func:`violation` sums the relative violations; :func:`rank_key`
+The training limits are the goals tightened by a margin per constraint (``tau_margin``,
+``chattering_margin``, ``lam_margin``; each defaults to ``margin``), and training counts a
+success only below ``(1 - success_margin)`` of the success tolerance, so that a candidate
+that is feasible on the training scenarios keeps some slack on scenarios it never saw. :func:`violation` sums the relative violations; :func:`rank_key`
 orders candidates feasibility-first (a feasible candidate beats every infeasible one; among
 feasible ones the lower f wins, among infeasible ones the lower violation wins).
 """
@@ -45,7 +46,10 @@ class Goals:
       itae: target of the objective (mean post-fault ITAE ratio); reported, not enforced.
       success: minimum success rate. tau: max p99 max|tau| ratio. chattering: max
         chattering ratio. lam: max lam_hat error ratio.
-      margin: relative tightening of the ratio limits used in training (0: none).
+      margin: relative tightening of the ratio limits used in training (0: none);
+        ``tau_margin``, ``chattering_margin``, ``lam_margin`` override it per constraint.
+      success_margin: training counts a success when the last-window RMS error is below
+        ``(1 - success_margin) * SUCCESS_TOL`` (the judged table uses SUCCESS_TOL).
       tau_tail: share of the scenarios in the tail mean that stands in for the p99.
     """
 
@@ -56,6 +60,10 @@ class Goals:
     lam: float = 1.5
     margin: float = 0.1
     tau_tail: float = 0.02
+    tau_margin: float | None = None
+    chattering_margin: float | None = None
+    lam_margin: float | None = None
+    success_margin: float = 0.0
 
     def __post_init__(self):
         for name in ("itae", "tau", "chattering", "lam"):
@@ -64,15 +72,29 @@ class Goals:
                 raise ValueError(f"Goals.{name} = {v!r} is invalid: must be a finite ratio > 0")
         if not (isinstance(self.success, (int, float)) and 0 <= self.success <= 1):
             raise ValueError(f"Goals.success = {self.success!r} is invalid: must be in [0, 1]")
-        if not (isinstance(self.margin, (int, float)) and 0 <= self.margin < 1):
-            raise ValueError(f"Goals.margin = {self.margin!r} is invalid: must be in [0, 1)")
+        for name in ("margin", "tau_margin", "chattering_margin", "lam_margin", "success_margin"):
+            v = getattr(self, name)
+            if v is None and name != "margin" and name != "success_margin":
+                continue
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 <= v < 1):
+                raise ValueError(f"Goals.{name} = {v!r} is invalid: must be in [0, 1)")
         if not (isinstance(self.tau_tail, (int, float)) and 0 < self.tau_tail <= 0.5):
             raise ValueError(f"Goals.tau_tail = {self.tau_tail!r} is invalid: must be in (0, 0.5]")
 
+    def margins(self) -> dict:
+        """The margin of each ratio constraint (its own, else ``margin``)."""
+        own = {"tau": self.tau_margin, "chattering": self.chattering_margin,
+               "lam": self.lam_margin}
+        return {k: self.margin if v is None else float(v) for k, v in own.items()}
+
     def limits(self) -> dict:
-        """Training limits of the four constraint ratios (tightened by the margin)."""
-        f = 1.0 - self.margin
-        return {"tau": self.tau * f, "chattering": self.chattering * f, "lam": self.lam * f}
+        """Training limits of the three ratio constraints (tightened by their margins)."""
+        m = self.margins()
+        return {k: getattr(self, k) * (1.0 - m[k]) for k in ("tau", "chattering", "lam")}
+
+    def train_success_tol(self) -> float:
+        """Last-window RMS error [rad] below which training counts a success."""
+        return SUCCESS_TOL * (1.0 - self.success_margin)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -85,8 +107,9 @@ def tail_mean(x, share: float) -> float:
     return float(np.mean(x[-k:]))
 
 
-def statistics(terms, goals: Goals) -> dict:
-    """Batch statistics of one candidate's terms (N, 6)."""
+def statistics(terms, goals: Goals, *, success_tol: float = SUCCESS_TOL) -> dict:
+    """Batch statistics of one candidate's terms (N, 6); success counts the runs that did
+    not diverge with a last-window RMS error below ``success_tol``."""
     t = np.asarray(terms, float)
     div = t[:, _I["diverged"]] > 0
     ok = ~div
@@ -95,7 +118,7 @@ def statistics(terms, goals: Goals) -> dict:
     tau = np.where(np.isfinite(t[:, _I["max_tau"]]), t[:, _I["max_tau"]], np.inf)
     return {
         "itae": float(itae[ok].mean()) if ok.any() else math.inf,
-        "success": float(np.mean(ok & (t[:, _I["rms_last"]] < SUCCESS_TOL))),
+        "success": float(np.mean(ok & (t[:, _I["rms_last"]] < success_tol))),
         "tau_p99": float(np.percentile(tau, 99)),
         "tau_tail": tail_mean(tau, goals.tau_tail),
         "chattering": float(np.mean(t[:, _I["chattering"]])),

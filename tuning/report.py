@@ -226,8 +226,9 @@ def render_report(tuner, doc, figs) -> str:
              + f" | {float(np.asarray(con.beta)):.4g} | {rho[0]:.4g} | {rho[1]:.4g} |")
     s += ["", f"delta = ({tuner.delta[0]:.4g}, {tuner.delta[1]:.4g}) "
           f"({tuner.delta_info.get('method', '')}).", "",
-          "## Training set (the constrained problem, limits tightened by the margin "
-          f"{goals.margin:g})", "",
+          "## Training set (the constrained problem, limits tightened by the margins "
+          + ", ".join(f"{k} {v:g}" for k, v in goals.margins().items())
+          + f"; success below {goals.train_success_tol():g} rad)", "",
           "| ITAE ratio | success | tau (tail mean / paper p99) | chattering | lam error | feasible |",
           "|---|---|---|---|---|---|",
           "| " + " | ".join(_fmt(res["ratios"][k]) for k in ("itae", "success", "tau", "chattering", "lam"))

@@ -70,8 +70,8 @@ class Context:
         self.log = log or (lambda msg: None)
         ref_terms = [self.values(self.theta0[None], k, count=False)[0]
                      for k in range(len(self.parts))]
-        self.ref = [statistics(t, goals) for t in ref_terms]  # the paper's gains, per part
-        self.ref_all = statistics(np.concatenate(ref_terms), goals)
+        self.ref = [self.stats(t) for t in ref_terms]  # the paper's gains, per part
+        self.ref_all = self.stats(np.concatenate(ref_terms))
 
     def values(self, thetas, part: int, *, count=True) -> np.ndarray:
         """True-sign terms (P, minibatch, 6) of up to ``population`` thetas on one part."""
@@ -93,8 +93,12 @@ class Context:
         self.spent += GRAD_COST * self.minibatch
         return val[0], jac[0]
 
+    def stats(self, terms) -> dict:
+        """Training statistics (success with the training tolerance)."""
+        return statistics(terms, self.goals, success_tol=self.goals.train_success_tol())
+
     def score(self, terms, part: int) -> tuple[dict, tuple]:
-        rat = ratios(statistics(terms, self.goals), self.ref[part])
+        rat = ratios(self.stats(terms), self.ref[part])
         return rat, rank_key(rat, self.goals)
 
     def rescore(self, thetas) -> list[tuple[dict, tuple]]:
@@ -104,7 +108,7 @@ class Context:
         out = []
         for i in range(thetas.shape[0]):
             terms = np.concatenate([per[k][i] for k in range(len(self.parts))])
-            rat = ratios(statistics(terms, self.goals), self.ref_all)
+            rat = ratios(self.stats(terms), self.ref_all)
             out.append((rat, rank_key(rat, self.goals)))
         return out
 

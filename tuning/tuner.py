@@ -144,7 +144,7 @@ class Tuner:
 
         shown = None if progress is None else (
             lambda spent, budget, best, _: progress(spent, budget, best, self.timing["search_s"]))
-        res = search.run(self.method, self.ctx, c.budget, n_final=c.population,
+        res = search.run(self.method, self.ctx, c.budget, n_final=c.finalists,
                          candidates=self.candidates, after_step=after_step, progress=shown)
         self.timing["select_s"] = time.perf_counter() - last[0]
         self.result = {"theta": res.theta, "ratios": res.ratios, "feasible": res.key[0] == 0,

@@ -10,6 +10,7 @@ import os
 import re
 import sys
 import time
+import warnings
 
 import numpy as np
 
@@ -19,9 +20,16 @@ from ..metrics import STATUS_NAMES, SUMMARY_KEYS, Metrics
 from ..rollout import n_steps_for
 from ..scenarios import ScenarioDistribution
 from ..sweep import CONTROLLERS, REPRODUCIBLE_XLA_FLAG, SweepResult, make_controller
-from .common import Parser, error_line, run_main
+from ..store import MANIFEST
+from .common import (Parser, StopFlag, check_cpu_devices, check_out, error_line,
+                     remove_outputs, run_main)
 
 PROG = "python -m spacejax.sweep"
+#: the folder of per-chunk results (spacejax.store) inside --out
+CHUNKS = "chunks"
+#: every file or folder this command may write in --out (what --force removes)
+OUTPUTS = ("scenarios.csv", "scenarios.npz", "summary.json", "histograms.png", "worst.png",
+           "worst_trajectories.npz", "envelope.png", "envelope.npz", CHUNKS)
 
 
 DIST_FLAGS = {"p_fail": "--p-fail", "p_joint1": "--p-joint1", "onset_min": "--onset-min",
@@ -40,7 +48,11 @@ def _parser():
     p.add_argument("--n", type=int, default=1000, help="number of scenarios (default 1000)")
     p.add_argument("--controller", default="smftc", choices=CONTROLLERS)
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--force", action="store_true", help="write into a non-empty --out")
+    p.add_argument("--force", action="store_true",
+                   help="write into a non-empty --out (removes this command's earlier outputs "
+                        "there, and nothing else)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the interrupted sweep in --out (same options)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--chunk-size", type=int, default=256)
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
@@ -57,12 +69,13 @@ def _parser():
     p.add_argument("--grid-size", type=int, default=10, help="grid cells per axis (default 10)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--cpu-devices", type=int, default=None,
-                   help="host devices to shard each chunk over on CPU (default: the number "
-                        "of cores this process may use; 1 turns sharding off)")
+                   help="host devices to run the chunks on (CPU; default: the number "
+                        "of cores this process may use; 1: one device)")
     p.add_argument("--allow-fma", action="store_true",
-                   help=f"do not add {REPRODUCIBLE_XLA_FLAG} to XLA_FLAGS (1.4-1.6x faster on "
-                        f"CPU, but results then change in the last bits, amplified by the "
-                        f"sliding mode, with chunking and device count)")
+                   help=f"do not add {REPRODUCIBLE_XLA_FLAG} to XLA_FLAGS (1.2-1.6x faster on "
+                        f"CPU; results still do not depend on chunking or device count, but "
+                        f"resimulated trajectories then differ from the sweep in the last "
+                        f"bits, amplified by the sliding mode)")
     d = ScenarioDistribution()
     g = p.add_argument_group("scenario distribution")
     g.add_argument("--p-fail", help=f"P(0, 1, 2 joints fail), e.g. 0.1,0.4,0.5 (default "
@@ -145,8 +158,9 @@ def _check_args(a):
                         ("--grid-size", a.grid_size, 1)):
         if v < lo:
             raise ValueError(f"{name} {v} is invalid: must be >= {lo}")
-    if a.cpu_devices is not None and a.cpu_devices < 1:
-        raise ValueError(f"--cpu-devices {a.cpu_devices} is invalid: must be >= 1")
+    check_cpu_devices(a.cpu_devices, xla.cpu_count())
+    if a.resume and a.force:
+        raise ValueError("--resume and --force exclude each other")
     if a.worst_key not in Metrics._fields:
         raise ValueError(f"--worst-key {a.worst_key!r} is invalid: must be one of "
                          f"{', '.join(Metrics._fields)}")
@@ -165,11 +179,12 @@ def _check_args(a):
     gains = load_gains(a.gains) if a.gains is not None else None
     if gains is not None and a.controller == "ctc":
         raise ValueError("--gains applies only to --controller smftc or smftc-literal")
-    if os.path.exists(a.out) and not os.path.isdir(a.out):
-        raise ValueError(f"--out {a.out}: exists and is not a directory")
-    if os.path.isdir(a.out) and os.listdir(a.out) and not a.force:
-        raise ValueError(f"--out {a.out}: directory exists and is not empty (use --force)")
-    return dist, gains, make_controller(a.controller, gains)
+    controller = make_controller(a.controller, gains)
+    if a.resume and not os.path.isfile(os.path.join(a.out, CHUNKS, MANIFEST)):
+        raise ValueError(f"--resume: {a.out} holds no interrupted sweep "
+                         f"({CHUNKS}/{MANIFEST} is missing)")
+    check_out(a.out, force=a.force, resume=a.resume)  # last: creates --out
+    return dist, gains, controller
 
 
 def _worst_cases(a, res, controller, worst):
@@ -225,10 +240,30 @@ def main(argv=None) -> int:
         return 2
     except SystemExit as e:  # --help
         return int(e.code or 0)
-    # before JAX starts: one function per rollout loop, FMA-free code, one device per core
+    # before JAX starts: one function per rollout loop, one device per core, FMA-free code
+    # (so that a resimulated trajectory has the sweep's bits: trajectory mode is another
+    # program, which XLA contracts into FMAs differently)
     notes = xla.configure(small_loops=True, reproducible=not a.allow_fma,
                           cpu_devices=a.cpu_devices or xla.cpu_count())
     return _run(a, dist, gains, controller, notes)
+
+
+def _config(a, dist, controller, notes) -> dict:
+    return {"n": a.n, "seed": a.seed, "controller": a.controller, "t_final": a.t_final,
+            "dt": a.dt, "dtype": a.dtype, "chunk_size": a.chunk_size,
+            "cpu_codegen": "fma allowed" if a.allow_fma else notes["reproducible"],
+            "cpu_devices": notes["cpu_devices"], "xla_small_loop_kernels": notes["small_loops"],
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "gains": gains_dict(controller.gains) if hasattr(controller, "gains") else None,
+            "distribution": dist.to_dict()}
+
+
+def _manifest(config: dict) -> dict:
+    """What the chunks are the results of: the options that change any result bit (not the
+    device count, which does not)."""
+    keep = ("n", "seed", "controller", "t_final", "dt", "dtype", "chunk_size", "cpu_codegen",
+            "gains", "distribution")
+    return {k: config[k] for k in keep}
 
 
 def _run(a, dist, gains, controller, notes) -> int:
@@ -236,19 +271,43 @@ def _run(a, dist, gains, controller, notes) -> int:
 
     from ..plots import figure_histograms, save_figure
     from ..scenarios import sample_scenarios
-    from ..sweep import run_sweep
+    from ..store import ChunkStore, StoreError
+    from ..sweep import ShortSweepWarning, SweepInterrupted, run_sweep
 
     jax.config.update("jax_enable_x64", True)  # sample in float64; the rollout uses --dtype
     if float(dist.onset_max) >= a.t_final:
         print(f"{PROG}: note: fault onsets up to {float(dist.onset_max):g} s reach past "
               f"--t-final {a.t_final:g} s; those faults never start", file=sys.stderr)
     out = a.out
-    os.makedirs(out, exist_ok=True)
+    if a.force:
+        remove_outputs(out, OUTPUTS)
     t0 = time.perf_counter()
     scenarios = sample_scenarios(a.seed, a.n, dist)
-    res = run_sweep(scenarios, controller, t_final=a.t_final, dt=a.dt, chunk_size=a.chunk_size,
-                    progress=not a.quiet, dtype=a.dtype)
+    config = _config(a, dist, controller, notes)
+    try:
+        store = ChunkStore(os.path.join(out, CHUNKS), _manifest(config), resume=a.resume)
+    except StoreError as e:
+        print(error_line(PROG, e), file=sys.stderr)
+        return 2
+    resumed = store.done
+    try:
+        with StopFlag() as stop, warnings.catch_warnings():
+            warnings.simplefilter("ignore", ShortSweepWarning)  # the note above says it
+            res = run_sweep(scenarios, controller, t_final=a.t_final, dt=a.dt,
+                            chunk_size=a.chunk_size, progress=not a.quiet, dtype=a.dtype,
+                            store=store, should_stop=stop)
+    except SweepInterrupted as e:
+        write_json(os.path.join(out, "summary.json"),
+                   {"partial": True, "done": e.done, "n": e.n, "chunks_done": store.done,
+                    "config": config, "outputs": [os.path.relpath(f, out) for f in store.files()],
+                    "timing": {"wall_s": time.perf_counter() - t0}})
+        print(("" if a.quiet else "\n") + f"{PROG}: interrupted: {e.done} of {e.n} scenarios done and kept in "
+              f"{out}/{CHUNKS}; continue with --resume", file=sys.stderr)
+        return 130
+    t_swept = time.perf_counter()
     res.write_csv(os.path.join(out, "scenarios.csv"))
+    write_npz(os.path.join(out, "scenarios.npz"), res.columns(), compressed=False)
+    t_written = time.perf_counter()
     figures = {"histograms": "histograms.png"}
     save_figure(figure_histograms(res), os.path.join(out, "histograms.png"))
     worst = res.worst(a.worst, a.worst_key)
@@ -262,20 +321,20 @@ def _run(a, dist, gains, controller, notes) -> int:
         grid, fig = _envelope(a, gains)
         save_figure(fig, os.path.join(out, "envelope.png"))
         figures["envelope"] = "envelope.png"
-    config = {**res.config, "n": a.n, "seed": a.seed,
-              "cpu_codegen": "fma allowed" if a.allow_fma else notes["reproducible"],
-              "cpu_devices": notes["cpu_devices"], "xla_small_loop_kernels": notes["small_loops"],
-              "xla_flags": os.environ.get("XLA_FLAGS", ""),
-              "gains": gains_dict(controller.gains) if hasattr(controller, "gains") else None,
-              "distribution": dist.to_dict()}
-    summary = {"config": config, "summary": res.summary(),
-               "timing": {**res.timing, "wall_s": time.perf_counter() - t0},
+    config = {**res.config, **config}
+    outputs = ["scenarios.csv", "scenarios.npz", "summary.json", *figures.values()] + \
+        (["worst_trajectories.npz"] if len(worst) else []) + (["envelope.npz"] if grid else []) + \
+        [os.path.relpath(f, out) for f in store.files()]
+    summary = {"partial": False, "config": config, "summary": res.summary(),
+               "resumed_chunks": resumed, "outputs": outputs,
+               "timing": {**res.timing, "wall_s": time.perf_counter() - t0,
+                          "write_s": t_written - t_swept},
                "worst": {"key": a.worst_key, "cases": worst_info}, "figures": figures}
     if grid is not None:
         summary["envelope"] = grid
     write_json(os.path.join(out, "summary.json"), summary)
     _print_summary(res, worst, a.worst_key)
-    print(f"wrote {out}/scenarios.csv, summary.json, " + ", ".join(figures.values())
+    print(f"wrote {out}/scenarios.csv, scenarios.npz, summary.json, " + ", ".join(figures.values())
           + (", worst_trajectories.npz" if len(worst) else "") + (", envelope.npz" if grid else ""))
     return 0
 

@@ -1,0 +1,109 @@
+"""spacejax.blocks: fixed-shape blocks on every device; the same bits for any device count,
+block size and chunking with XLA's default (FMA) code generation."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from spacejax import blocks
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@jax.jit
+def _f(scale, lanes):
+    x, y = lanes
+    return {"a": scale * x + jnp.sin(y), "b": jnp.stack([x, y], axis=-1)}
+
+
+def test_run_blocks_equals_one_call_and_drops_the_padding():
+    x = np.arange(11.0)
+    y = np.linspace(0, 1, 11)
+    whole = _f(2.0, (x, y))
+    for block in (2, 3, 4, 11, 16):
+        out = blocks.run_blocks(_f, (x, y), 11, block=block, shared=(2.0,))
+        assert out["a"].shape == (11,) and out["b"].shape == (11, 2)
+        np.testing.assert_array_equal(out["a"], np.asarray(whole["a"]))
+        np.testing.assert_array_equal(out["b"], np.asarray(whole["b"]))
+
+
+def test_iter_blocks_yields_in_order_from_start_and_can_be_abandoned():
+    x = np.arange(10.0)
+    got = [(k, real, out["a"]) for k, real, out in
+           blocks.iter_blocks(_f, (x, x), 10, block=4, shared=(1.0,), start=1)]
+    assert [(k, real) for k, real, _ in got] == [(1, 4), (2, 2)]
+    np.testing.assert_array_equal(got[1][2], x[8:] + np.sin(x[8:]))
+    it = blocks.iter_blocks(_f, (x, x), 10, block=2, shared=(1.0,))
+    next(it)
+    it.close()  # the pool shuts down; nothing hangs
+
+
+def test_take_block_pads_with_the_last_real_lane():
+    lanes, real = blocks.take_block({"v": np.arange(5)}, 1, 3, 5)
+    assert real == 2 and lanes["v"].tolist() == [3, 4, 4]
+
+
+@pytest.mark.parametrize("bad", [1, 0, -3, 2.5, True, "8"])
+def test_bad_block_is_refused_with_its_name(bad):
+    with pytest.raises(ValueError, match="block"):
+        blocks.check_block(bad)
+
+
+_TWO = r"""
+import sys
+import numpy as np, jax
+jax.config.update("jax_enable_x64", True)
+import spacejax as sj
+from tuning.engine import RolloutSettings, population_metrics
+from tuning.params import from_gains
+assert len(jax.local_devices()) == 2
+dist = sj.ScenarioDistribution(onset_min=0.3, onset_max=1.5, lam_hat0_min=0.5, lam_hat0_max=1.5,
+                               v0_max=0.2, dqd0_max=0.05)
+sc = sj.sample_scenarios(5, 7, dist)
+th0 = from_gains(sj.paper_gains(), np.array([0.05, 0.07])).theta
+th = th0 + 0.3 * np.random.default_rng(1).standard_normal((3, 8))
+out = {}
+for dtype in ("float32", "float64"):
+    st = RolloutSettings(t_final=2.5, dt=2e-3, dtype=dtype)
+    out[dtype + "_d1"] = population_metrics(th, sc, [0.05, 0.07], st, devices=1)
+    out[dtype + "_d2"] = population_metrics(th, sc, [0.05, 0.07], st, devices=2)
+for cs in (2, 3, 7):
+    for nd in (1, 2):
+        r = sj.run_sweep(sc, t_final=2.5, dt=2e-3, chunk_size=cs, devices=jax.local_devices()[:nd])
+        for k, v in r.metrics._asdict().items():
+            out[f"sweep_{cs}_{nd}_{k}"] = np.asarray(v)
+np.savez(sys.argv[1], **out)
+"""
+
+
+@pytest.mark.slow
+def test_same_bits_for_any_device_count_and_block_size_with_fma(tmp_path):
+    """XLA's default code generation (FMA on, no FMA-free flag), two host devices: the
+    tuner's population terms and the sweep's metrics are bit-identical on 1 and 2 devices
+    and for every chunk size."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    out = tmp_path / "r.npz"
+    p = subprocess.run([sys.executable, "-c", _TWO, str(out)], env=env, cwd=ROOT,
+                       capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    r = np.load(out)
+    for dtype in ("float32", "float64"):
+        assert np.isfinite(r[dtype + "_d1"]).any()
+        np.testing.assert_array_equal(r[dtype + "_d1"], r[dtype + "_d2"], err_msg=dtype)
+    names = sorted({k.split("_", 3)[3] for k in r.files if k.startswith("sweep_")})
+    for name in names:
+        base = r[f"sweep_2_1_{name}"]
+        for cs in (2, 3, 7):
+            for nd in (1, 2):
+                np.testing.assert_array_equal(r[f"sweep_{cs}_{nd}_{name}"], base,
+                                              err_msg=f"{name} chunk {cs} devices {nd}")
