@@ -307,6 +307,8 @@ def configure(a) -> dict:
             raise ValueError("--batches must be >= 1")
         cfg["throughput"]["batches"] = a.batches
     if a.t_final is not None:
+        if not (math.isfinite(a.t_final) and a.t_final > 0):
+            raise ValueError(f"--t-final {a.t_final!r} is invalid: must be a finite number > 0 [s]")
         cfg["throughput"]["t_final"] = a.t_final
     if a.repeats is not None:
         if a.repeats < 1:
@@ -322,7 +324,9 @@ def configure(a) -> dict:
     if a.seed is not None:
         cfg["seed"] = a.seed
     if a.jobs is not None:
-        cfg["jobs"] = max(1, a.jobs)
+        if a.jobs < 1:
+            raise ValueError(f"--jobs {a.jobs} is invalid: must be >= 1")
+        cfg["jobs"] = a.jobs
     cfg["engine"] = a.engine
     cfg["xla_modes"] = list(XLA_MODES if a.compare_xla else XLA_MODES[:1])
     cfg["loss"] = a.loss
@@ -377,7 +381,8 @@ def _write(results, files, a, log):
         except Exception as e:  # the figure is a convenience
             results["errors"].append(f"figure: {type(e).__name__}: {e}")
     md = scrub(render(results))
-    results["files"] = {k: p.name for k, p in files.items() if k != "png" or results.get("figure")}
+    results["files"] = {k: p.name for k, p in files.items()
+                        if k != "partial" and (k != "png" or results.get("figure"))}
     files["json"].write_text(json.dumps(jsonable(results), indent=1) + "\n")
     files["md"].write_text(md + "\n")
     print(md)
@@ -402,6 +407,14 @@ def _plan(a):
     clash = [str(p) for p in files.values() if p.exists()]
     if clash and not a.force:
         raise ValueError(f"{', '.join(clash)} exist (use --force to overwrite or --name)")
+    try:  # before any work: an --out that cannot be created or written is refused now
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"--out {out}: cannot write there ({e.strerror})") from None
+    files["partial"] = out / f"{stem}.partial.jsonl"
     return cfg, sections, files
 
 
@@ -429,8 +442,10 @@ def _collect(results, sec, dev, task, r):
         results[sec] = r
 
 
-def measure(cfg, sections, profile, log) -> dict:
-    """Run the worker tasks of ``sections`` (``cfg["jobs"]`` at once); the result dict."""
+def measure(cfg, sections, profile, log, partial=None) -> dict:
+    """Run the worker tasks of ``sections`` (``cfg["jobs"]`` at once); the result dict.
+    ``partial``: a JSON-lines file that gets each task's result as it completes (so an
+    interrupted or failed run keeps what it measured)."""
     t0 = time.perf_counter()
     meta = environment(cfg["dtypes"])
     tasks = build_tasks(cfg, sections)
@@ -440,7 +455,13 @@ def measure(cfg, sections, profile, log) -> dict:
     with cf.ThreadPoolExecutor(max_workers=cfg["jobs"]) as ex:
         futs = [(sec, dev, task, ex.submit(run_task, task, devices=dev, timeout_s=timeout, log=log))
                 for sec, dev, task in tasks]
-        outs = [(sec, dev, task, f.result()) for sec, dev, task, f in futs]
+        outs = []
+        for sec, dev, task, f in futs:
+            outs.append((sec, dev, task, f.result()))
+            if partial is not None:  # each result on disk as soon as it is in
+                with open(partial, "a") as fh:
+                    fh.write(json.dumps(jsonable({"section": sec, "devices": dev, "task": task,
+                                                  "result": outs[-1][3]})) + "\n")
     for sec, dev, task, r in outs:
         _collect(results, sec, dev, task, r)
     for sec in sections:
@@ -470,8 +491,9 @@ def main(argv=None) -> int:
             print(f"benchmarks.run: error: --merge: {type(e).__name__}: {e}", file=sys.stderr)
             return 2
     else:
-        results = measure(cfg, sections, a.profile, log)
+        results = measure(cfg, sections, a.profile, log, partial=files["partial"])
     _write(results, files, a, log)
+    files["partial"].unlink(missing_ok=True)  # the full result is written
     return 0
 
 

@@ -81,6 +81,14 @@ def check_field(owner: str, name: str, value, rule: str, ok) -> None:
         raise ValueError(f"{owner}.{name} = {float(shown)!r} is invalid: must be {rule}")
 
 
+def check_joint_shape(owner: str, name: str, value, n: int = 2, what: str = "per joint") -> None:
+    """Raise ValueError unless ``value`` has shape (n,) or (N, n) (a batch axis first)."""
+    shape = np.shape(value)
+    if not (len(shape) in (1, 2) and shape[-1] == n):
+        raise ValueError(f"{owner}.{name} has shape {shape}: must be ({n},) {what}, or (N, {n}) "
+                         f"with a batch axis first")
+
+
 def positive_finite(owner, name, value):
     check_field(owner, name, value, "finite and > 0", lambda a: np.isfinite(a) & (a > 0))
 

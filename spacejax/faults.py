@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ._pytree import check_field, float_leaf, pytree_dataclass, repr_with_units
+from ._pytree import check_field, check_joint_shape, float_leaf, pytree_dataclass, repr_with_units
 
 
 @pytree_dataclass
@@ -24,6 +24,8 @@ class FaultScenario:
     ramp: object
 
     def __post_init__(self):
+        for name in ("t_fault", "lam", "ramp"):
+            check_joint_shape("FaultScenario", name, getattr(self, name))
         check_field("FaultScenario", "t_fault", self.t_fault, "finite and >= 0 [s]",
                     lambda a: np.isfinite(a) & (a >= 0))
         check_field("FaultScenario", "lam", self.lam, "in (0, 1]",

@@ -23,7 +23,8 @@ import numpy as np
 
 from .controllers import SMFTCGains
 
-__all__ = ["to_jsonable", "from_jsonable", "write_json", "write_csv", "write_npz",
+__all__ = ["to_jsonable", "from_jsonable", "write_json", "write_csv", "write_csv_columns",
+           "write_npz",
            "atomic_write", "load_gains", "gains_dict"]
 
 _NONFINITE = {"inf": math.inf, "-inf": -math.inf, "nan": math.nan}
@@ -92,6 +93,26 @@ def write_csv(path, rows: list[dict]) -> None:
             w.writeheader()
             for r in rows:
                 w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
+
+    atomic_write(path, write)
+
+
+def write_csv_columns(path, columns: dict, *, block: int = 20000) -> None:
+    """Columns (equal-length arrays) as CSV, the same text as :func:`write_csv` of their
+    rows, written ``block`` rows at a time (memory ~ block, not the row count), atomically."""
+    names = list(columns)
+    n = len(next(iter(columns.values()))) if names else 0
+
+    def cell(v):
+        return repr(v) if isinstance(v, float) else v
+
+    def write(tmp):
+        with open(tmp, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(names)
+            for lo in range(0, n, block):
+                cols = [np.asarray(columns[k][lo:lo + block]).tolist() for k in names]
+                w.writerows([cell(v) for v in row] for row in zip(*cols))
 
     atomic_write(path, write)
 

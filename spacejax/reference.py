@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._numerics import sincos
-from ._pytree import check_field, float_leaf, pytree_dataclass, repr_with_units
+from ._pytree import check_field, check_joint_shape, float_leaf, pytree_dataclass, repr_with_units
 
 
 @pytree_dataclass
@@ -24,6 +24,7 @@ class SineReference:
 
     def __post_init__(self):
         for name in ("amplitude", "omega", "phase", "offset"):
+            check_joint_shape("SineReference", name, getattr(self, name))
             check_field("SineReference", name, getattr(self, name), "finite",
                         lambda a: np.isfinite(a))
         check_field("SineReference", "omega", self.omega, ">= 0 [rad/s]", lambda a: a >= 0)

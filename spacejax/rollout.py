@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import metrics
 from .controllers import Observation, RefSample
@@ -249,6 +250,22 @@ def n_steps_for(t_final, dt) -> int:
     return n
 
 
+#: the rollout dtypes: float16 and bfloat16 overflow the bounds (1e6 N m) and lose momentum
+DTYPES = ("float32", "float64")
+
+
+def check_dtype(dtype):
+    """The rollout dtype (None: float64 with x64, else float32); anything but float32 and
+    float64 is refused by name."""
+    try:
+        d = jnp.dtype(dtype) if dtype is not None else jnp.dtype(jnp.result_type(float))
+    except TypeError:
+        d = None
+    if d is None or d.name not in DTYPES:
+        raise ValueError(f"dtype = {dtype!r} is invalid: must be one of {', '.join(DTYPES)}")
+    return d
+
+
 def simulate(robot: RobotParams, controller, fault: FaultScenario | None = None,
              reference: SineReference | None = None, *, t_final: float = 30.0,
              dt: float = 1e-3, x0: PlantState | None = None, model: RobotParams | None = None,
@@ -298,14 +315,15 @@ def simulate(robot: RobotParams, controller, fault: FaultScenario | None = None,
     fault = no_fault() if fault is None else fault
     reference = paper_reference() if reference is None else reference
     model = robot if model is None else model
-    try:
-        dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
-    except TypeError:
-        raise ValueError(f"dtype = {dtype!r} is invalid: must be a float dtype") from None
-    if not jnp.issubdtype(dtype, jnp.floating):
-        raise ValueError(f"dtype = {dtype!r} is invalid: must be a float dtype")
+    dtype = check_dtype(dtype)
     robot, model, controller, fault, reference = _cast((robot, model, controller, fault, reference), dtype)
     x0 = initial_state(robot, reference) if x0 is None else x0
+    if not (isinstance(x0, tuple) and len(x0) == 2):
+        raise ValueError(f"x0 = {x0!r} is invalid: must be a PlantState(q, qd)")
+    for name, v in zip(("q", "qd"), x0):
+        if np.shape(v) != (3,):
+            raise ValueError(f"x0.{name} has shape {np.shape(v)}: must be (3,) "
+                             f"([theta0, theta1, theta2]; vmap simulate for a batch)")
     x0 = PlantState(*_cast(tuple(x0), dtype))
     return _rollout_jit(robot, model, controller, fault, reference, x0, n_steps=n, dt=float(dt),
                         decimate=decimate, metrics_only=bool(metrics_only), window=float(window),

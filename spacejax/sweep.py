@@ -33,10 +33,10 @@ import numpy as np
 from . import xla
 from .blocks import MIN_BLOCK, compile_for, iter_blocks, n_blocks, take_block
 from .controllers import CTC, SMFTC, SMFTCGains, ctc, smftc, with_initial_state
-from .io import load_gains, write_csv
+from .io import load_gains, write_csv_columns
 from .metrics import OK, STATUS_NAMES, SUCCESS_TOL, SUMMARY_KEYS, Metrics
 from .params import RobotParams, paper_robot
-from .rollout import n_steps_for, simulate
+from .rollout import check_dtype, n_steps_for, simulate
 from .scenarios import ScenarioDistribution, Scenarios, sample_scenarios
 
 try:  # JAX >= 0.6 exports shard_map at the top level
@@ -219,9 +219,7 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
     if not (isinstance(chunk_size, (int, np.integer)) and chunk_size >= 1):
         raise ValueError(f"chunk_size = {chunk_size!r} is invalid: must be an integer >= 1")
     nominal = paper_robot() if nominal is None else nominal
-    dtype = np.dtype(jnp.result_type(float) if dtype is None else jnp.dtype(dtype))
-    if not np.issubdtype(dtype, np.floating):
-        raise ValueError(f"dtype = {dtype!r} is invalid: must be a float dtype")
+    dtype = np.dtype(check_dtype(dtype))
     devices = list(jax.local_devices() if devices is None else devices)
     n_dev = len(devices)
     n = len(scenarios)
@@ -358,8 +356,8 @@ class SweepResult:
 
     def write_csv(self, path) -> None:
         """Write :meth:`to_rows` as CSV (floats with full precision, inf as 'inf'),
-        atomically (:func:`spacejax.io.write_csv`)."""
-        write_csv(path, self.to_rows())
+        atomically, a block of rows at a time (:func:`spacejax.io.write_csv_columns`)."""
+        write_csv_columns(path, self.columns())
 
     def worst(self, k: int = 5, key: str = "rms_error_post") -> np.ndarray:
         """Positions of the ``k`` worst scenarios, worst first: diverged ones (earliest

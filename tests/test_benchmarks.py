@@ -205,3 +205,17 @@ def test_smoke_gradient_compile_and_tuning_sections(tmp_path):
         assert "| gradient |" in cp.stdout and "| cmaes |" in cp.stdout, cp.stdout[-3000:]
     if tuning_errors:  # reported, not silently accepted (the tuning package is separate)
         pytest.skip(f"benchmark tuning section failed: {tuning_errors}")
+
+
+@pytest.mark.parametrize("argv,word", [(["--jobs", "0"], "--jobs 0"),
+                                       (["--t-final", "nan"], "--t-final nan"),
+                                       (["--out", "/proc/spacejax-bench/o"], "cannot write there")])
+def test_bad_options_are_refused_before_any_work(argv, word, tmp_path, capsys):
+    from benchmarks.run import main
+
+    if "--out" not in argv:
+        argv = argv + ["--out", str(tmp_path)]
+    rc = main(["--profile", "smoke", "--name", "x", *argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and word in err[0], err
+    assert not (tmp_path / "x.json").exists()

@@ -502,3 +502,33 @@ def test_gain_gradients_match_finite_differences(case):
         assert g == pytest.approx(fd, rel=1e-5, abs=1e-8), f"{name}: grad {g}, FD {fd}"
     # the loss depends on every gain
     assert all(abs(float(getattr(grad, n))) > 1e-4 for n in GAIN_NAMES)
+
+
+# ------------------------------------------------------------------ dtypes and shapes
+
+@pytest.mark.parametrize("dtype", ["float16", "bfloat16", "int32", "complex64", "nonsense"])
+def test_only_float32_and_float64_rollouts(dtype):
+    with pytest.raises(ValueError, match=r"dtype = .* must be one of float32, float64"):
+        sj.simulate(sj.paper_robot(), sj.smftc(), t_final=0.01, dtype=dtype, metrics_only=True)
+    with pytest.raises(ValueError, match=r"dtype"):
+        sj.run_sweep(sj.sample_scenarios(0, 2), t_final=0.01, dtype=dtype)
+
+
+@pytest.mark.parametrize("q,qd,field,shape", [((0.0, 0.0), (0.0, 0.0, 0.0), "x0.q", r"\(2,\)"),
+                                              ((0.0, 0.0, 0.0), np.zeros((4, 3)), "x0.qd", r"\(4, 3\)")])
+def test_initial_state_shape_is_checked(q, qd, field, shape):
+    x0 = sj.PlantState(q=np.asarray(q), qd=np.asarray(qd))
+    with pytest.raises(ValueError, match=rf"{field} has shape {shape}: must be \(3,\)"):
+        sj.simulate(sj.paper_robot(), sj.smftc(), t_final=0.01, x0=x0, metrics_only=True)
+
+
+@pytest.mark.parametrize("kw,field", [(dict(t_fault=(1.0, 2.0, 3.0), lam=(0.5, 0.5, 0.5)), "t_fault"),
+                                      (dict(lam=0.5), "lam"), (dict(ramp=np.zeros((2, 2, 2))), "ramp")])
+def test_fault_and_reference_shapes_are_checked_at_construction(kw, field):
+    with pytest.raises(ValueError, match=rf"FaultScenario\.{field} has shape .*must be \(2,\) per joint"):
+        sj.step_fault(**kw)
+    with pytest.raises(ValueError, match=r"SineReference\.omega has shape \(3,\)"):
+        sj.sine_reference(omega=(1.0, 1.0, 1.0))
+    # a batch axis first is accepted
+    assert np.shape(sj.step_fault(t_fault=np.ones((5, 2)), lam=np.full((5, 2), 0.5),
+                                  ramp=np.zeros((5, 2))).t_fault) == (5, 2)

@@ -575,3 +575,49 @@ def test_short_sweep_warns_that_faults_fall_beyond_the_horizon():
     sc = sw.sample_scenarios(0, 8)  # onsets 5-20 s
     with pytest.warns(sw.ShortSweepWarning, match="t_final = 1 s"):
         sw.run_sweep(sc, t_final=1.0, dt=4e-3, chunk_size=8)
+
+
+_ONE_ANSWER = textwrap.dedent("""
+    import numpy as np, jax
+    jax.config.update("jax_enable_x64", True)
+    import spacejax as sj
+    assert sj.xla.configure(reproducible=True, small_loops=False)["reproducible"] == "fma-free"
+    dist = sj.ScenarioDistribution(onset_min=0.3, onset_max=1.5, p_ramp=0.5, ramp_max=1.0,
+                                   lam_hat0_min=0.5, lam_hat0_max=1.5, v0_max=0.2)
+    sc = sj.sample_scenarios(9, 6, dist)
+    for name in ("smftc", "smftc-literal"):
+        r = sj.run_sweep(sc, name, t_final=3.0, dt=2e-3, chunk_size=4)
+        ctrl = sj.make_controller(name)
+        trajs = sj.resimulate(sc, np.arange(6), ctrl, t_final=3.0, dt=2e-3, decimate=5)
+        for i, tr in enumerate(trajs):
+            direct = sj.simulate(controller=sc.controller_for(i, ctrl), t_final=3.0, dt=2e-3,
+                                 decimate=1, model=sj.paper_robot(), **sc.get(i))
+            for f, a, b, c in zip(sj.Metrics._fields, tr.metrics, direct.metrics, r.metrics):
+                assert np.array_equal(np.asarray(a), np.asarray(c)[i], equal_nan=True), (name, i, f)
+                assert np.array_equal(np.asarray(b), np.asarray(c)[i], equal_nan=True), (name, i, f)
+    print("one answer")
+""")
+
+
+@pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"),
+                    reason="FMA-free code generation (--xla_cpu_max_isa=AVX) is x86 only")
+def test_resimulate_and_trajectory_mode_reproduce_the_sweep_with_reproducible_code():
+    """spacejax.xla.configure(reproducible=True), the documented easy path: a scenario's
+    resimulated trajectory and simulate() in trajectory mode have the sweep's metrics, bit
+    for bit (the projected and the literal law)."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    p = subprocess.run([sys.executable, "-c", _ONE_ANSWER], env=env, cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "one answer" in p.stdout
+
+
+def test_block_csv_writer_writes_the_text_of_the_row_writer(result, tmp_path):
+    from spacejax.io import write_csv, write_csv_columns
+
+    write_csv(tmp_path / "rows.csv", result.to_rows())
+    write_csv_columns(tmp_path / "cols.csv", result.columns(), block=3)  # several blocks
+    text = (tmp_path / "rows.csv").read_bytes()
+    assert text == (tmp_path / "cols.csv").read_bytes()
+    assert text.count(b"\n") == len(result) + 1

@@ -37,6 +37,7 @@ class ToyContext:
     """
 
     score = search.Context.score
+    stats = search.Context.stats
     rescore = search.Context.rescore
 
     def __init__(self, a, n=8, population=8):
@@ -69,7 +70,8 @@ class ToyContext:
         return self._terms(theta), jac
 
 
-A = np.array([1.0, -0.5, 0.3, 0.0, 0.2, -0.2, 0.1, 0.4])
+# A[2] (u_alpha) = theta0[2]: CMA-ES does not move alpha (search.FIXED)
+A = np.array([1.0, -0.5, 0.0, 0.3, 0.2, -0.2, 0.1, 0.4])
 OPT = np.r_[0.35, A[1:]]
 
 
@@ -85,6 +87,8 @@ def test_methods_find_the_constrained_optimum_of_a_toy_problem(name, budget):
     assert res.theta[0] == pytest.approx(0.35, abs=0.02)
     assert np.max(np.abs(res.theta[1:] - A[1:])) < 0.05, res.theta
     assert res.ratios["chattering"] <= 1.35 + 1e-9
+    if name == "cmaes":
+        assert res.theta[2] == 0.0  # alpha is not searched
 
 
 def test_random_search_is_feasible_but_a_floor():

@@ -33,9 +33,10 @@ LAM_HAT0_RANGE = (0.5, 1.5)
 #: training limits = goals x (1 - MARGIN): the held-out p99 of max|tau| measured up to
 #: ~0.15 above the training tail mean (docs/tuning.md)
 MARGIN = 0.15
-#: margins of the chattering and lam_hat error limits: their held-out ratios came out within
-#: 0.1 below the training ones (docs/tuning.md)
-SOFT_MARGIN = 0.05
+#: margin of the chattering limit: its held-out ratio came out below the training one in
+#: every run (docs/tuning.md); lam_hat error: up to 0.1 above it
+CHATTERING_MARGIN = 0.05
+LAM_MARGIN = 0.1
 #: training counts a success below (1 - SUCCESS_MARGIN) x 1e-2 rad of last-window RMS error
 SUCCESS_MARGIN = 0.3
 V0_MAX = 0.2
@@ -76,7 +77,7 @@ class TuneConfig:
     """
 
     method: str = "cmaes"
-    budget: int = 56320
+    budget: int = 64000
     population: int = 10
     minibatch: int = 128
     train_set: int = 512
@@ -92,7 +93,7 @@ class TuneConfig:
     holdout_seed: int | None = None
     holdout: int = 1000
     goals: dict = dataclasses.field(default_factory=lambda: Goals(
-        margin=MARGIN, chattering_margin=SOFT_MARGIN, lam_margin=SOFT_MARGIN,
+        margin=MARGIN, chattering_margin=CHATTERING_MARGIN, lam_margin=LAM_MARGIN,
         success_margin=SUCCESS_MARGIN).to_dict())
     dist: dict = dataclasses.field(default_factory=lambda: dict(TRAIN_DIST))
     lam_hat0_range: tuple = LAM_HAT0_RANGE

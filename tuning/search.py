@@ -38,6 +38,10 @@ from .engine import TERMS, RolloutSettings, population_grads, population_metrics
 from .params import N_THETA
 from .problem import Goals, SUCCESS_TOL, rank_key, ratios, statistics, tail_mean, violation
 
+#: theta entries CMA-ES does not move: u_alpha. Only alpha / beta (in k2i) and alpha Gamma
+#: (eq. (20)) reach the controller, and beta and Gamma already move both; a search over
+#: alpha too spends its steps along a direction that changes nothing.
+FIXED = (2,)
 #: cost of one tanh-Jacobian rollout in true-sign rollouts (measured: docs/tuning.md)
 GRAD_COST = 25.0
 METHODS = ("cmaes", "hybrid", "gradient", "random")
@@ -124,15 +128,18 @@ class Candidate:
 
 
 class CMAES:
-    """CMA-ES on epsilon-constrained ranks (``sigma0`` in theta units: log-gains, logits)."""
+    """CMA-ES on epsilon-constrained ranks (``sigma0`` in theta units: log-gains, logits),
+    over the theta entries not in ``fixed`` (default :data:`FIXED`: alpha stays at theta0's)."""
 
     name = "cmaes"
 
     def __init__(self, theta0, *, sigma0=0.3, population=10, seed=0, budget=None,
-                 eps_share=0.6):
+                 eps_share=0.6, fixed=FIXED):
         from cmaes import CMA
 
-        self.opt = CMA(mean=np.asarray(theta0, float).copy(), sigma=sigma0,
+        self.theta0 = np.asarray(theta0, float).copy()
+        self.free = np.array([i for i in range(len(self.theta0)) if i not in set(fixed)])
+        self.opt = CMA(mean=self.theta0[self.free].copy(), sigma=sigma0,
                        population_size=population, seed=seed)
         self.gen = 0
         self.means = []
@@ -147,8 +154,14 @@ class CMAES:
         f = max(0.0, 1.0 - spent / (self.eps_share * self.budget))
         return self.eps0 * f * f
 
+    def full(self, x) -> np.ndarray:
+        """The (8,) theta of a point of the search space (fixed entries from theta0)."""
+        th = self.theta0.copy()
+        th[self.free] = np.asarray(x, float)
+        return th
+
     def center(self):
-        return np.asarray(self.opt.mean, float)
+        return self.full(self.opt.mean)
 
     def finalists(self, k: int) -> list:
         """The last ``k`` distribution means: averages over a generation, so less favoured
@@ -167,7 +180,8 @@ class CMAES:
 
     def step(self, ctx: Context) -> list[Candidate]:
         part = self.gen % len(ctx.parts)
-        xs = np.stack([self.opt.ask() for _ in range(self.opt.population_size)])
+        zs = np.stack([self.opt.ask() for _ in range(self.opt.population_size)])
+        xs = np.stack([self.full(z) for z in zs])
         terms = ctx.values(xs, part)
         scored = [ctx.score(t, part) for t in terms]
         viol = [violation(r, ctx.goals) for r, _ in scored]
@@ -178,7 +192,7 @@ class CMAES:
         order = sorted(range(len(xs)), key=lambda i: _eps_key(scored[i][0], viol[i], eps))
         rank = np.empty(len(xs))
         rank[order] = np.arange(len(xs))
-        self.opt.tell([(xs[i], float(rank[i])) for i in range(len(xs))])
+        self.opt.tell([(zs[i], float(rank[i])) for i in range(len(zs))])
         self.means.append(self.center())
         self.gen += 1
         return [Candidate(xs[i], scored[i][0], scored[i][1], ctx.spent, self.name, part)
