@@ -28,7 +28,9 @@ _DIST_FLAGS = [("--p-joint1", "p_joint1"), ("--onset-min", "onset_min"),
                ("--amp-max", "amp_max"), ("--omega-min", "omega_min"),
                ("--omega-max", "omega_max")]
 _GOAL_FLAGS = [("--goal-itae", "itae"), ("--min-success", "success"), ("--max-tau", "tau"),
-               ("--max-chattering", "chattering"), ("--max-lam", "lam"), ("--margin", "margin")]
+               ("--max-chattering", "chattering"), ("--max-lam", "lam"), ("--margin", "margin"),
+               ("--margin-chattering", "chattering_margin"), ("--margin-lam", "lam_margin"),
+               ("--success-margin", "success_margin")]
 _CONFIG_FLAGS = ("method", "budget", "population", "minibatch", "train_set", "sigma0", "lr",
                  "mu", "split", "t_final", "dt", "dtype", "seed", "holdout", "holdout_seed",
                  "delta_scenarios", "v0_max")
@@ -79,8 +81,12 @@ def parser():
     g = p.add_argument_group("goals (ratios to the paper's gains on the same scenarios)")
     gd = d.goals
     for flag, field in _GOAL_FLAGS:
+        what = {"margin": "training margin of the torque limit (and of any limit without "
+                          "its own)", "chattering_margin": "training margin of the chattering "
+                          "limit", "lam_margin": "training margin of the lam_hat error limit",
+                "success_margin": "training counts a success below (1 - this) x 1e-2 rad"}
         g.add_argument(flag, dest="g_" + field, type=float, default=None,
-                       help=f"{field} (default {gd[field]:g})")
+                       help=f"{what.get(field, field)} (default {gd[field]:g})")
     g = p.add_argument_group("scenario distribution (spacejax.sweep.ScenarioDistribution)")
     g.add_argument("--p-fail", default=None, help="P(0, 1, 2 joints fail), e.g. 0.1,0.4,0.5")
     for flag, field in _DIST_FLAGS:
