@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import statistics
 import sys
 import time
@@ -141,6 +142,23 @@ def task_baselines(p):
             res["vectorised"].append({"batch": n, "t_final": T, "n_steps": n_steps, "times_s": times,
                                       "median_s": med, "steps_per_s": n * n_steps / med})
             vec_metrics = (n, m)
+        # (d) native C reference (benchmarks/native.py), same batches, 1 thread and one per
+        # core, float64 and float32; skipped with the reason when no C compiler is found
+        from . import native
+
+        res["native"] = []
+        if not native.available("float64"):
+            res["native_unavailable"] = native.unavailable_reason("float64")
+        for n in sorted(vb["batches"]) if native.available("float64") else []:
+            sc = cm.to_baseline(cm.head(sc_all, n))
+            for dtype in ("float64", "float32"):
+                for threads in sorted({1, os.cpu_count() or 1}):
+                    rate = native.time_native(sc, cd, model, t_final=T, dt=dt, threads=threads,
+                                              dtype=dtype, repeats=max(1, vb["repeats"]))
+                    res["native"].append({"batch": n, "t_final": T, "n_steps": n_steps,
+                                          "dtype": dtype, "threads": threads,
+                                          "steps_per_s": rate})
+            native_m = native.rollout_native(sc, cd, model, t_final=T, dt=dt)
         # (b) per-scenario loop: the first scenarios, same horizon
         n_loop = p["loop"]["n"]
         sc = cm.to_baseline(cm.head(sc_all, n_loop))
@@ -161,7 +179,10 @@ def task_baselines(p):
         eng = cm.Engine(cm.head(sc_all, n_ref), c, t_final=T, dt=dt, dtype="float64", devices=1,
                         kind=p.get("engine", "auto"))
         ref_all = cm.metrics_dict(eng.warm_up())
-        for label, m_np, n in (("vectorised", vec_m, n_ag), ("loop", loop_m, n_loop)):
+        checks = [("vectorised", vec_m, n_ag), ("loop", loop_m, n_loop)]
+        if res["native"]:
+            checks.append(("native", native_m, min(n_ag, len(native_m["status"]))))
+        for label, m_np, n in checks:
             ref = {k: v[:n] for k, v in ref_all.items()}
             got = {k: np.asarray(v)[:n] for k, v in m_np.items()}
             agree = {k: cm.rel_diff(got[k], ref[k]) for k in bl.METRIC_FIELDS

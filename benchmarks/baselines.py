@@ -192,11 +192,13 @@ def reference(sc: dict, t):
 
 
 def _sign(S, kind, width):
-    if kind == "hard":
+    if kind in ("hard", "ste"):  # "ste": the true sign forward (its surrogate is only a slope)
         return np.sign(S)
     if kind == "tanh":
         return np.tanh(S / width)
-    return np.clip(S / width, -1.0, 1.0)
+    if kind == "sat":
+        return np.clip(S / width, -1.0, 1.0)
+    raise ValueError(f"sign = {kind!r} is invalid: must be hard, ste, tanh or sat")
 
 
 # --------------------------------------------------------------------------------------

@@ -115,6 +115,14 @@ def baseline_speedups(baselines: dict, tp) -> list:
                 sj = _at_batch(tp, c, "float64", dev, v["batch"])
                 if sj:
                     out.append(_speedup(c, "NumPy vectorised", v["batch"], v["steps_per_s"], sj, dev))
+        for v in res.get("native", []):
+            if v["dtype"] != "float64":
+                continue
+            for dev in devices:
+                sj = _at_batch(tp, c, "float64", dev, v["batch"])
+                if sj and v["threads"] == dev:
+                    out.append(_speedup(c, f"native C ({v['threads']} thread(s))", v["batch"],
+                                        v["steps_per_s"], sj, dev))
         lp = res.get("loop")
         ivp = [r for r in res.get("ivp", []) if r.get("equiv_steps", 0) > 0]
         ivp_rate = (sum(r["equiv_steps"] for r in ivp) / sum(r["wall_s"] for r in ivp)) if ivp else None
@@ -282,6 +290,12 @@ def _baseline_rows(res, bl) -> list:
         for v in r["vectorised"]:
             rows.append([c, "NumPy vectorised (a)", v["batch"], f"{v['t_final']:g} s", v["median_s"],
                          f"{v['steps_per_s']:.3g}", "-"])
+        for v in r.get("native", []):
+            rows.append([c, f"native C, {v['dtype']}, {v['threads']} thread(s) (d)", v["batch"],
+                         f"{v['t_final']:g} s", v["batch"] * v["n_steps"] / v["steps_per_s"],
+                         f"{v['steps_per_s']:.3g}", "gcc -O3, no FMA"])
+        if r.get("native_unavailable"):
+            rows.append([c, "native C (d)", "-", "-", "-", "-", r["native_unavailable"]])
         lp = r["loop"]
         rows.append([c, "per-scenario NumPy loop (b)", f"{lp['n']} x 1", f"{lp['t_final']:g} s",
                      lp["wall_s"], f"{lp['steps_per_s']:.3g}", "-"])
