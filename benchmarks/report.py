@@ -257,18 +257,56 @@ def _render_header(res) -> list:
     return L
 
 
+def fma_table(res) -> list:
+    """Per (controller, dtype, devices, batch): FMA-free and FMA throughput, and the native C
+    reference at the same batch and dtype with one thread per device, with the ratios."""
+    tp = res.get("throughput") or []
+    free = {(r["controller"], r["dtype"], r["devices"], r["batch"]): r for r in rows_ok(tp, "fma-free")}
+    native = {}
+    for c, b in ((res.get("baselines") or {}).get("controllers") or {}).items():
+        for v in b.get("native", []):
+            native[(c, v["dtype"], v["threads"], v["batch"])] = v["steps_per_s"]
+    out = []
+    for r in rows_ok(tp):
+        key = (r["controller"], r["dtype"], r["devices"], r["batch"])
+        f = free.get(key)
+        if not f:
+            continue
+        nat = native.get(key)
+        out.append({"controller": r["controller"], "dtype": r["dtype"], "devices": r["devices"],
+                    "batch": r["batch"], "fma_free": f["steps_per_s"], "fma": r["steps_per_s"],
+                    "fma_over_free": r["steps_per_s"] / f["steps_per_s"], "native": nat,
+                    "free_over_native": f["steps_per_s"] / nat if nat else None,
+                    "fma_over_native": r["steps_per_s"] / nat if nat else None})
+    return out
+
+
 def _render_throughput(res, tp) -> list:
     L = ["## 1. Rollout throughput (metrics only)", ""]
     rows = []
     for r in tp:
         state = r.get("error") or r.get("skipped") or ""
-        rows.append([r["controller"] + (" (XLA default)" if r.get("xla") == "xla-default" else ""),
+        tag = {"xla-default": " (XLA default)", "fma-free": " (FMA-free)"}.get(r.get("xla"), "")
+        rows.append([r["controller"] + tag,
                      r["dtype"], r["devices"], r["batch"],
                      f"{r['t_final']:g} s / {r['n_steps']}", r.get("compile_s"), r.get("median_s"),
                      f"{r['steps_per_s']:.3g}" if "steps_per_s" in r else "-",
                      r.get("engine", "-"), state])
     L += _table(["controller", "dtype", "devices", "batch", "horizon / steps", "compile [s]",
                  "median [s]", "scenario-steps/s", "engine", "note"], rows) + [""]
+    ft = fma_table(res)
+    if ft:
+        L += ["FMA-free code (`--xla_cpu_max_isa=AVX`, the sweep CLI's default: re-simulated "
+              "trajectories have the sweep's bits) against FMA code (results still independent "
+              "of chunking and devices, `spacejax.blocks`) and the native C reference "
+              "(`benchmarks/native.py`, one thread per device), same run:", ""]
+        L += _table(["controller", "dtype", "devices", "batch", "FMA-free steps/s", "FMA steps/s",
+                     "FMA / FMA-free", "native C steps/s", "FMA-free / native", "FMA / native"],
+                    [[x["controller"], x["dtype"], x["devices"], x["batch"], f"{x['fma_free']:.3g}",
+                      f"{x['fma']:.3g}", f"{x['fma_over_free']:.2f}x",
+                      f"{x['native']:.3g}" if x["native"] else "-",
+                      f"{x['free_over_native']:.2f}x" if x["native"] else "-",
+                      f"{x['fma_over_native']:.2f}x" if x["native"] else "-"] for x in ft]) + [""]
     xs = res.get("derived", {}).get("xla_speedups", [])
     if xs:
         L += ["spacejax's XLA setting (one compiled function per rollout loop, see "

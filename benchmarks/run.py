@@ -98,6 +98,8 @@ SECTIONS = ("throughput", "baselines", "gradient", "compile", "tuning")
 
 #: throughput rows: "spacejax" (its XLA setting, spacejax.xla) or "xla-default" (opted out)
 XLA_MODES = ("spacejax", "xla-default")
+#: throughput rows with FMA-free code (the sweep CLI's default), measured with --compare-fma
+FMA_FREE = "fma-free"
 
 
 def _env(devices: int, xla: str = "spacejax") -> dict:
@@ -106,6 +108,10 @@ def _env(devices: int, xla: str = "spacejax") -> dict:
     if xla == "xla-default":
         env["SPACEJAX_XLA_DEFAULTS"] = "1"
     flags = re.sub(r"--xla_force_host_platform_device_count=\S+", "", env.get("XLA_FLAGS", "")).split()
+    if xla == FMA_FREE:
+        from spacejax.xla import REPRODUCIBLE_FLAG
+
+        flags = [f for f in flags if "xla_cpu_max_isa" not in f] + [REPRODUCIBLE_FLAG]
     env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={int(devices)}"])
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     env.setdefault("JAX_PLATFORMS", "cpu")
@@ -277,6 +283,9 @@ def parser():
     p.add_argument("--compare-xla", action="store_true",
                    help="also measure throughput with XLA's default CPU runtime "
                         "(SPACEJAX_XLA_DEFAULTS=1), for the speed-up of spacejax's XLA setting")
+    p.add_argument("--compare-fma", action="store_true",
+                   help="also measure throughput with FMA-free code (--xla_cpu_max_isa=AVX, the "
+                        "sweep CLI's default), beside the FMA rows and the native C reference")
     p.add_argument("--jobs", type=int, default=None,
                    help="worker processes at once (default 1; >1 only for smoke runs: they share CPUs)")
     p.add_argument("--seed", type=int, default=None)
@@ -328,7 +337,8 @@ def configure(a) -> dict:
             raise ValueError(f"--jobs {a.jobs} is invalid: must be >= 1")
         cfg["jobs"] = a.jobs
     cfg["engine"] = a.engine
-    cfg["xla_modes"] = list(XLA_MODES if a.compare_xla else XLA_MODES[:1])
+    cfg["xla_modes"] = list(XLA_MODES if a.compare_xla else XLA_MODES[:1]) + \
+        ([FMA_FREE] if a.compare_fma else [])
     cfg["loss"] = a.loss
     n = cfg["throughput"]["t_final"] / cfg["dt"]
     if abs(n - round(n)) > 1e-9 or round(n) < 1:
