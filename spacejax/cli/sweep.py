@@ -321,7 +321,7 @@ def _run(a, dist, gains, controller, notes) -> int:
         grid, fig = _envelope(a, gains)
         save_figure(fig, os.path.join(out, "envelope.png"))
         figures["envelope"] = "envelope.png"
-    config = {**res.config, **config}
+    config = {**res.config, **{k: v for k, v in config.items() if k != "chunk_size"}}
     outputs = ["scenarios.csv", "scenarios.npz", "summary.json", *figures.values()] + \
         (["worst_trajectories.npz"] if len(worst) else []) + (["envelope.npz"] if grid else []) + \
         [os.path.relpath(f, out) for f in store.files()]
