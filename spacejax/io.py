@@ -84,22 +84,16 @@ def write_json(path, obj, *, indent: int = 2) -> None:
 
 
 def write_csv(path, rows: list[dict]) -> None:
-    """Rows of dicts as CSV with a header (floats with full precision: repr, so inf is
-    'inf'), written atomically."""
-
-    def write(tmp):
-        with open(tmp, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else [])
-            w.writeheader()
-            for r in rows:
-                w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
-
-    atomic_write(path, write)
+    """Rows of dicts (the keys of the first row) as CSV with a header: the text of
+    :func:`write_csv_columns` of their columns, written atomically."""
+    names = list(rows[0]) if rows else []
+    write_csv_columns(path, {k: [r[k] for r in rows] for k in names})
 
 
 def write_csv_columns(path, columns: dict, *, block: int = 20000) -> None:
-    """Columns (equal-length arrays) as CSV, the same text as :func:`write_csv` of their
-    rows, written ``block`` rows at a time (memory ~ block, not the row count), atomically."""
+    """Columns (equal-length arrays or lists) as CSV with a header, floats with full
+    precision (``repr``: 'inf', 'nan'), written ``block`` rows at a time (memory ~ block,
+    not the row count), atomically."""
     names = list(columns)
     n = len(next(iter(columns.values()))) if names else 0
 

@@ -613,11 +613,21 @@ def test_resimulate_and_trajectory_mode_reproduce_the_sweep_with_reproducible_co
     assert "one answer" in p.stdout
 
 
-def test_block_csv_writer_writes_the_text_of_the_row_writer(result, tmp_path):
+def test_block_csv_writer_writes_the_text_of_a_row_by_row_dictwriter(result, tmp_path):
+    """The CSV (several blocks of rows) against the standard library's DictWriter fed one
+    row at a time, floats as repr; and write_csv of rows writes the same text."""
+    import csv as _csv
+
     from spacejax.io import write_csv, write_csv_columns
 
-    write_csv(tmp_path / "rows.csv", result.to_rows())
-    write_csv_columns(tmp_path / "cols.csv", result.columns(), block=3)  # several blocks
-    text = (tmp_path / "rows.csv").read_bytes()
-    assert text == (tmp_path / "cols.csv").read_bytes()
-    assert text.count(b"\n") == len(result) + 1
+    rows = result.to_rows()
+    with open(tmp_path / "ref.csv", "w", newline="") as fh:
+        w = _csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
+    write_csv_columns(tmp_path / "cols.csv", result.columns(), block=3)
+    write_csv(tmp_path / "rows.csv", rows)
+    ref = (tmp_path / "ref.csv").read_bytes()
+    assert ref == (tmp_path / "cols.csv").read_bytes() == (tmp_path / "rows.csv").read_bytes()
+    assert ref.count(b"\n") == len(result) + 1

@@ -43,6 +43,7 @@ import numpy as np
 import spacejax as sj
 from spacejax.dynamics import forward_dynamics
 
+from .engine import cast_floats
 from .params import DELTA_FLOOR
 
 
@@ -68,15 +69,6 @@ def xi_series(plant: sj.RobotParams, nominal: sj.RobotParams, q, qd, tau_applied
 #: scenarios per batched trajectory call of estimate_delta
 BATCH = 16
 _xi_batch = jax.jit(jax.vmap(xi_series, in_axes=(0, None, 0, 0, 0)))
-
-
-def _cast(tree, dtype):
-    """Float leaves of a pytree as ``dtype`` (numpy); other leaves unchanged."""
-    def c(a):
-        a = np.asarray(a)
-        return a.astype(dtype) if np.issubdtype(a.dtype, np.floating) else a
-
-    return jax.tree_util.tree_map(c, tree)
 
 
 @functools.partial(jax.jit, static_argnames=("t_final", "dt", "decimate"))
@@ -130,11 +122,11 @@ def estimate_delta(scenarios, controller, *, nominal: sj.RobotParams | None = No
     dec = decimate if n_steps % decimate == 0 else 1
     dtype = np.dtype(jnp.result_type(float) if dtype is None else dtype)
     size = min(BATCH, n)  # every call has this many scenarios (the last one padded)
-    ctrl, nom = _cast(controller, dtype), _cast(nominal, dtype)
+    ctrl, nom = cast_floats(controller, dtype), cast_floats(nominal, dtype)
     all_xi = []
     for lo in range(0, n, size):  # trajectories in batches (memory ~ size x samples)
         real = min(size, n - lo)
-        host = _cast(scenarios.take(np.minimum(np.arange(lo, lo + size), n - 1)).numpy(), dtype)
+        host = cast_floats(scenarios.take(np.minimum(np.arange(lo, lo + size), n - 1)).numpy(), dtype)
         tr = _trajectories(host, ctrl, nom, t_final=float(t_final), dt=float(dt), decimate=dec)
         applied = np.asarray(tr.lam) * np.asarray(tr.tau)
         xi = np.asarray(_xi_batch(host.robot, nom, tr.q, tr.qd, applied.astype(dtype)))[:real]

@@ -99,14 +99,22 @@ def initial_states(scen) -> tuple[np.ndarray, np.ndarray]:
             np.broadcast_to(np.asarray(v0, float), (n, 2)))
 
 
+def cast_floats(tree, dtype):
+    """The pytree with its float leaves as numpy ``dtype``; other leaves as numpy, unchanged."""
+    def c(a):
+        a = np.asarray(a)
+        return a.astype(dtype) if np.issubdtype(a.dtype, np.floating) else a
+
+    return jax.tree_util.tree_map(c, tree)
+
+
 def _flat_args(thetas, scen, dtype):
     """(P*N) flattened candidate and scenario arrays: candidate-major."""
     p = thetas.shape[0]
-    cast = lambda a: np.asarray(a).astype(dtype) if np.issubdtype(np.asarray(a).dtype, np.floating) else np.asarray(a)
     s = scen.numpy()
     sc = (s.robot, s.fault, s.reference, sj.PlantState(*s.x0), *initial_states(s))
-    sc = jax.tree_util.tree_map(lambda a: cast(np.tile(a, (p,) + (1,) * (np.ndim(a) - 1))), sc)
-    th = cast(np.repeat(np.asarray(thetas, float), len(s), axis=0))
+    sc = cast_floats(jax.tree_util.tree_map(lambda a: np.tile(a, (p,) + (1,) * (np.ndim(a) - 1)), sc), dtype)
+    th = cast_floats(np.repeat(np.asarray(thetas, float), len(s), axis=0), dtype)
     return th, sc
 
 
