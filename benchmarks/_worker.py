@@ -143,22 +143,32 @@ def task_baselines(p):
                                       "median_s": med, "steps_per_s": n * n_steps / med})
             vec_metrics = (n, m)
         # (d) native C reference (benchmarks/native.py), same batches, 1 thread and one per
-        # core, float64 and float32; skipped with the reason when no C compiler is found
+        # core, float64 and float32, the scalar kernel and (when it builds) the SIMD batch
+        # kernel; skipped with the reason when no C compiler is found
         from . import native
 
         res["native"] = []
         if not native.available("float64"):
             res["native_unavailable"] = native.unavailable_reason("float64")
+        kernels = ["scalar"]
+        if native.available("float64", "batch"):
+            kernels.append("batch")
+        elif native.available("float64"):
+            res["native_batch_unavailable"] = native.unavailable_reason("float64", "batch")
         for n in sorted(vb["batches"]) if native.available("float64") else []:
             sc = cm.to_baseline(cm.head(sc_all, n))
-            for dtype in ("float64", "float32"):
-                for threads in sorted({1, os.cpu_count() or 1}):
-                    rate = native.time_native(sc, cd, model, t_final=T, dt=dt, threads=threads,
-                                              dtype=dtype, repeats=max(1, vb["repeats"]))
-                    res["native"].append({"batch": n, "t_final": T, "n_steps": n_steps,
-                                          "dtype": dtype, "threads": threads,
-                                          "steps_per_s": rate})
+            for kernel in kernels:
+                for dtype in ("float64", "float32"):
+                    for threads in sorted({1, os.cpu_count() or 1}):
+                        rate = native.time_native(sc, cd, model, t_final=T, dt=dt,
+                                                  threads=threads, dtype=dtype,
+                                                  repeats=max(1, vb["repeats"]), kernel=kernel)
+                        res["native"].append({"batch": n, "t_final": T, "n_steps": n_steps,
+                                              "dtype": dtype, "threads": threads,
+                                              "kernel": kernel, "steps_per_s": rate})
             native_m = native.rollout_native(sc, cd, model, t_final=T, dt=dt)
+            if "batch" in kernels:
+                native_b = native.rollout_native(sc, cd, model, t_final=T, dt=dt, kernel="batch")
         # (b) per-scenario loop: the first scenarios, same horizon
         n_loop = p["loop"]["n"]
         sc = cm.to_baseline(cm.head(sc_all, n_loop))
@@ -182,6 +192,8 @@ def task_baselines(p):
         checks = [("vectorised", vec_m, n_ag), ("loop", loop_m, n_loop)]
         if res["native"]:
             checks.append(("native", native_m, min(n_ag, len(native_m["status"]))))
+            if any(v.get("kernel") == "batch" for v in res["native"]):
+                checks.append(("native batch", native_b, min(n_ag, len(native_b["status"]))))
         for label, m_np, n in checks:
             ref = {k: v[:n] for k, v in ref_all.items()}
             got = {k: np.asarray(v)[:n] for k, v in m_np.items()}

@@ -20,6 +20,7 @@ from spacejax import ctc, paper_robot, simulate, smftc
 from spacejax.controllers import CTC, SMFTC, SMFTCGains
 
 from spacejax import Scenarios, run_sweep, sample_scenarios
+from spacejax.blocks import padded_lanes
 
 from . import baselines
 
@@ -128,8 +129,9 @@ class Engine:
     """Metrics-only batched rollout of a fixed batch: ``engine()`` runs it once and returns
     the metrics as numpy arrays (after the computation finished).
 
-    kind "sweep": spacejax.sweep.run_sweep (one chunk = the whole batch, sharded over the
-    first ``devices`` local devices; it caches its compiled chunk); kind "vmap":
+    kind "sweep": spacejax.sweep.run_sweep on the first ``devices`` local devices, one
+    thread each, the batch cut into one block per device (it caches its compiled block;
+    a single block would keep all but one device idle); kind "vmap":
     jax.jit(jax.vmap(simulate)) on one device. "auto": sweep.
     ``warm_up()`` makes the first call and sets ``compile_s`` (sweep: its AOT compile;
     vmap: tracing + lowering + XLA compile durations from jax.monitoring).
@@ -143,9 +145,10 @@ class Engine:
         devs = jax.local_devices()
         self.devices = devs if devices is None else devs[:devices]
         if self.kind == "sweep":
+            chunk = padded_lanes(-(-self.n // len(self.devices)))
             self._call = lambda: run_sweep(scenarios, controller, t_final=t_final, dt=dt,
-                                           chunk_size=self.n, devices=self.devices,
-                                           dtype=self.dtype.name)
+                                           chunk_size=chunk, devices=self.devices,
+                                           dtype=self.dtype.name, threads=1)
         elif self.kind == "vmap":
             if len(self.devices) != 1:
                 raise ValueError("the vmap engine runs on one device (use the sweep engine)")

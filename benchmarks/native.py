@@ -1,12 +1,25 @@
 """Optional native-code (C) reference of the closed loop, next to the NumPy baselines.
 
+Two kernels, selected by ``kernel=``:
+
+* ``"scalar"`` (default): ``benchmarks/native/closed_loop.c``, one scenario at a time, libm
+  sin/cos/tanh, no FMA contraction: agrees with NumPy to a few ulps per step;
+* ``"batch"``: ``benchmarks/native/closed_loop_batch.c``, the same model, discretisation and
+  metrics written for SIMD (lanes of ``lanes(dtype)`` scenarios in structure-of-arrays
+  layout, branch-free step, polynomial sin/cos/tanh, FMA contraction allowed, built with
+  ``-march=native -fopenmp-simd``): the fast native reference. Its float64 metrics agree
+  with the scalar kernel to ~1e-13 relative for CTC and the smooth-sign SMFTC (the hard
+  sign can follow a different chattering path after a last-bit difference, see
+  tests/test_native.py), and a scenario's metrics are bitwise independent of its lane,
+  of the batch size and of the thread count.
+
 ``benchmarks/native/closed_loop.c`` is a C99 port of :func:`benchmarks.baselines.rollout_vectorised`
 (same model, same discretisation: controller sampled every dt with zero-order hold, its
 memory by forward Euler, one classical RK4 plant step per dt with Lambda(t) at the stage
 times, the left-point metrics of ``baselines._Metrics`` with freeze-on-divergence). It is
 written from the model, not from spacejax's JAX code, and it needs no JAX.
 
-The shared library is built on first use with the system C compiler (``$CC`` if set, else
+Each shared library is built on first use with the system C compiler (``$CC`` if set, else
 ``cc``, ``gcc`` or ``clang`` from the PATH) into ``benchmarks/native/build/`` (keyed by a
 hash of the source, the compiler and the flags, so an edited source is rebuilt), and loaded
 with :mod:`ctypes`. Nothing here raises at import: :func:`available` says whether the
@@ -38,7 +51,9 @@ from . import baselines as bl
 
 HERE = Path(__file__).resolve().parent / "native"
 SOURCE = HERE / "closed_loop.c"
+SOURCE_BATCH = HERE / "closed_loop_batch.c"
 BUILD_DIR = HERE / "build"
+KERNELS = ("scalar", "batch")
 
 # flat layout of closed_loop.c (checked against cl_layout_* when the library is loaded)
 NS, NC, NM, NO = 31, 19, 27, 5
@@ -52,9 +67,16 @@ BASE_FLAGS = ["-std=c99", "-O3", "-fPIC", "-shared", "-pthread",
               # (the divergence checks need NaN/inf); errno is never read
               "-ffp-contract=off", "-fno-math-errno"]
 ARCH_FLAGS = ["-march=native"]
+# the batch kernel: FMA contraction allowed (still no -ffast-math: NaN/inf checks, and the
+# polynomial range reduction needs IEEE rounding); `#pragma omp simd` needs -fopenmp-simd
+BATCH_FLAGS = ["-std=c99", "-O3", "-fPIC", "-shared", "-pthread", "-ffp-contract=fast",
+               "-fno-math-errno", "-fopenmp-simd"]
+# tried in order: full-width AVX-512 (gcc prefers 256-bit vectors on some AVX-512 CPUs by
+# default), native, portable
+BATCH_ARCH_FLAGS = (["-march=native", "-mprefer-vector-width=512"], ["-march=native"], [])
 
 _lock = threading.Lock()
-_libs: dict = {}  # tag -> ctypes function, or an Exception explaining the failure
+_libs: dict = {}  # (kernel, tag) -> (rollout fn, lanes, math fn), or the Exception of the failure
 
 
 def compiler() -> str | None:
@@ -71,19 +93,27 @@ def compiler() -> str | None:
     return None
 
 
-def _build(tag: str) -> Path:
+def _check_kernel(kernel):
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel = {kernel!r} is invalid: must be one of {list(KERNELS)}")
+
+
+def _build(tag: str, kernel: str = "scalar") -> Path:
     cc = compiler()
     if cc is None:
         raise RuntimeError("no C compiler found ($CC, cc, gcc or clang on the PATH)")
-    if not SOURCE.is_file():
-        raise RuntimeError(f"source {SOURCE} is missing")
+    source, base, archs, stem = ((SOURCE, BASE_FLAGS, (ARCH_FLAGS, []), "closed_loop")
+                                 if kernel == "scalar" else
+                                 (SOURCE_BATCH, BATCH_FLAGS, BATCH_ARCH_FLAGS, "closed_loop_batch"))
+    if not source.is_file():
+        raise RuntimeError(f"source {source} is missing")
     defs = ["-DCL_FLOAT"] if tag == "f32" else []
-    src = SOURCE.read_bytes()
+    src = source.read_bytes()
     errors = []
-    for arch in (ARCH_FLAGS, []):  # retry without -march=native if the compiler rejects it
-        flags = BASE_FLAGS + arch + defs
+    for arch in archs:  # retry with fewer flags if the compiler rejects them
+        flags = base + arch + defs
         key = hashlib.sha256(src + "\0".join([cc] + flags).encode()).hexdigest()[:16]
-        lib = BUILD_DIR / f"closed_loop_{tag}_{key}.so"
+        lib = BUILD_DIR / f"{stem}_{tag}_{key}.so"
         if lib.is_file():
             return lib
         BUILD_DIR.mkdir(parents=True, exist_ok=True)
@@ -93,11 +123,11 @@ def _build(tag: str) -> Path:
         fd, tmp = tempfile.mkstemp(suffix=".so", prefix=f".{lib.stem}-", dir=BUILD_DIR)
         os.close(fd)
         try:
-            cp = subprocess.run([cc, *flags, "-o", tmp, str(SOURCE), "-lm"],
+            cp = subprocess.run([cc, *flags, "-o", tmp, str(source), "-lm"],
                                 capture_output=True, text=True, timeout=120)
             if cp.returncode == 0:
                 os.replace(tmp, lib)  # atomic: concurrent builders do not clash
-                for stale in BUILD_DIR.glob(f"closed_loop_{tag}_*.so"):  # older sources / flags
+                for stale in BUILD_DIR.glob(f"{stem}_{tag}_*.so"):  # older sources / flags
                     if stale != lib:
                         try:
                             stale.unlink()
@@ -110,55 +140,101 @@ def _build(tag: str) -> Path:
         finally:
             if os.path.exists(tmp):
                 os.unlink(tmp)
-    raise RuntimeError("building closed_loop.c failed:\n" + "\n".join(errors))
+    raise RuntimeError(f"building {source.name} failed:\n" + "\n".join(errors))
 
 
-def _load(tag: str):
-    """The ctypes rollout function for "f64" / "f32" (built and loaded once)."""
+def _open(tag: str, kernel: str):
+    """(rollout fn, lanes, math fn or None) of a freshly built and loaded library."""
+    lib = ctypes.CDLL(str(_build(tag, kernel)))
+    real = ctypes.c_double if tag == "f64" else ctypes.c_float
+    batch = kernel == "batch"
+    layout = getattr(lib, f"clb_layout_{tag}" if batch else f"cl_layout_{tag}")
+    layout.argtypes, layout.restype = [ctypes.POINTER(ctypes.c_int)], ctypes.c_int
+    lay = (ctypes.c_int * 6)()
+    layout(lay)
+    got, want = tuple(lay)[:5], (NS, NC, NM, NO, ctypes.sizeof(real))
+    if got != want or (batch and lay[5] < 1):
+        raise RuntimeError(f"layout of the library {tuple(lay)} != {want} expected")
+    fn = getattr(lib, f"rollout_batch_{tag}" if batch else f"rollout_{tag}")
+    p = ctypes.POINTER(real)
+    fn.argtypes = [p, ctypes.c_int, p, p, real, real, ctypes.c_int, p, ctypes.c_int, p]
+    fn.restype = ctypes.c_int
+    math_fn = None
+    if batch:
+        math_fn = getattr(lib, f"clb_math_{tag}")
+        math_fn.argtypes = [ctypes.c_int, p, ctypes.c_int, p]
+        math_fn.restype = ctypes.c_int
+    return fn, (int(lay[5]) if batch else 1), math_fn
+
+
+def _load_all(tag: str, kernel: str = "scalar"):
+    """(rollout fn, lanes, math fn) for "f64" / "f32" and a kernel (built and loaded once)."""
     with _lock:
-        got = _libs.get(tag)
+        got = _libs.get((kernel, tag))
         if got is None:
             try:
-                lib = ctypes.CDLL(str(_build(tag)))
-                real = ctypes.c_double if tag == "f64" else ctypes.c_float
-                layout = getattr(lib, f"cl_layout_{tag}")
-                layout.argtypes, layout.restype = [ctypes.POINTER(ctypes.c_int)], ctypes.c_int
-                lay = (ctypes.c_int * 5)()
-                layout(lay)
-                if tuple(lay) != (NS, NC, NM, NO, ctypes.sizeof(real)):
-                    raise RuntimeError(f"layout of the library {tuple(lay)} != "
-                                       f"{(NS, NC, NM, NO, ctypes.sizeof(real))} expected")
-                fn = getattr(lib, f"rollout_{tag}")
-                p = ctypes.POINTER(real)
-                fn.argtypes = [p, ctypes.c_int, p, p, real, real, ctypes.c_int, p,
-                               ctypes.c_int, p]
-                fn.restype = ctypes.c_int
-                got = fn
+                got = _open(tag, kernel)
             except Exception as e:  # remembered: available() reports it
                 got = e
-            _libs[tag] = got
+            _libs[(kernel, tag)] = got
     if isinstance(got, Exception):
-        raise RuntimeError(f"native closed loop unavailable: {got}") from got
+        raise RuntimeError(f"native closed loop ({kernel} kernel) unavailable: {got}") from got
     return got
 
 
-def available(dtype: str = "float64") -> bool:
-    """True when the library for ``dtype`` builds and loads (it is built now if needed).
-    Never raises; :func:`unavailable_reason` gives the reason when False."""
+def _load(tag: str, kernel: str = "scalar"):
+    """The ctypes rollout function for "f64" / "f32" (built and loaded once)."""
+    return _load_all(tag, kernel)[0]
+
+
+def available(dtype: str = "float64", kernel: str = "scalar") -> bool:
+    """True when the library of ``kernel`` ("scalar" or "batch") for ``dtype`` builds and
+    loads (it is built now if needed). Never raises; :func:`unavailable_reason` gives the
+    reason when False."""
+    if kernel not in KERNELS or dtype not in _DTYPES:
+        return False
     try:
-        _load(_DTYPES[dtype][2])
+        _load(_DTYPES[dtype][2], kernel)
         return True
     except Exception:
         return False
 
 
-def unavailable_reason(dtype: str = "float64") -> str:
+def unavailable_reason(dtype: str = "float64", kernel: str = "scalar") -> str:
     """'' when :func:`available`, else why not."""
     if dtype not in _DTYPES:
         return f"dtype = {dtype!r} is invalid: must be one of {sorted(_DTYPES)}"
-    if available(dtype):
+    if kernel not in KERNELS:
+        return f"kernel = {kernel!r} is invalid: must be one of {list(KERNELS)}"
+    if available(dtype, kernel):
         return ""
-    return str(_libs.get(_DTYPES[dtype][2], "no C compiler found"))
+    return str(_libs.get((kernel, _DTYPES[dtype][2]), "no C compiler found"))
+
+
+def lanes(dtype: str = "float64") -> int:
+    """Scenarios per SIMD group of the batch kernel (CLB_W of closed_loop_batch.c): batches
+    that are a multiple of it leave no padding lanes. Raises RuntimeError if unavailable."""
+    if dtype not in _DTYPES:
+        raise ValueError(f"dtype = {dtype!r} is invalid: must be one of {sorted(_DTYPES)}")
+    return _load_all(_DTYPES[dtype][2], "batch")[1]
+
+
+def batch_math(which: str, x, dtype: str = "float64") -> np.ndarray:
+    """The batch kernel's own polynomial ``which`` = "sin", "cos" or "tanh", elementwise
+    (for accuracy tests)."""
+    names = {"sin": 0, "cos": 1, "tanh": 2}
+    if which not in names:
+        raise ValueError(f"which = {which!r} is invalid: must be one of {list(names)}")
+    if dtype not in _DTYPES:
+        raise ValueError(f"dtype = {dtype!r} is invalid: must be one of {sorted(_DTYPES)}")
+    np_t, c_t, tag = _DTYPES[dtype]
+    fn = _load_all(tag, "batch")[2]
+    xa = np.ascontiguousarray(np.asarray(x, dtype=np_t).ravel())
+    out = np.empty_like(xa)
+    p = lambda a: a.ctypes.data_as(ctypes.POINTER(c_t))
+    if fn(names[which], p(xa), xa.size, p(out)) != 0:
+        raise ValueError("closed_loop_batch.c rejected the inputs")
+    return out.reshape(np.shape(x))
 
 
 # --------------------------------------------------------------------------------------
@@ -296,29 +372,33 @@ def _call(fn, scen, cvec, mvec, opts, t_final, dt, n_steps, threads, np_t, c_t):
     p = lambda a: a.ctypes.data_as(ctypes.POINTER(c_t))
     rc = fn(p(scen), n, p(cvec), p(mvec), t_final, dt, n_steps, p(opts), threads, p(out))
     if rc != 0:
-        raise ValueError(f"closed_loop.c rejected the inputs (code {rc})")
+        raise ValueError(f"the native closed loop rejected the inputs (code {rc})")
     return out
 
 
 def rollout_native(sc: dict, ctrl: dict, model: dict, *, t_final, dt, threads=1,
                    dtype="float64", window=None, lam_band=0.1,
-                   bounds=(math.pi, 100.0, 1e6)) -> dict:
+                   bounds=(math.pi, 100.0, 1e6), kernel="scalar") -> dict:
     """Fixed-step closed loop of the batch in C; same inputs, defaults and output as
     :func:`benchmarks.baselines.rollout_vectorised`: a dict of baselines.METRIC_FIELDS,
     per-joint metrics (n, 2), max_momentum and t_fail (n,) in ``dtype``, status (n,) int64
     (0 ok, 1 non-finite, 2 out of bounds). ``threads``: POSIX threads over the scenarios
     (the results do not depend on it). ``dtype``: "float64" or "float32" (all arithmetic
-    in that precision). Raises ValueError for bad inputs and RuntimeError when the library
-    cannot be built (see :func:`available`)."""
+    in that precision). ``kernel``: "scalar" (closed_loop.c) or "batch" (closed_loop_batch.c,
+    SIMD lanes, threads over groups of :func:`lanes` scenarios). Raises ValueError for bad
+    inputs and RuntimeError when the library cannot be built (see :func:`available`)."""
+    _check_kernel(kernel)
     args = _prepare(sc, ctrl, model, t_final, dt, threads, dtype, window, lam_band, bounds)
     *a, tag = args
-    return unpack_metrics(_call(_load(tag), *a))
+    return unpack_metrics(_call(_load(tag, kernel), *a))
 
 
 def time_native(sc: dict, ctrl: dict, model: dict, *, t_final, dt, threads=1, dtype="float64",
-                repeats=3, **kw) -> float:
+                repeats=3, kernel="scalar", **kw) -> float:
     """Scenario-steps per second, n * n_steps / wall, of :func:`rollout_native` (median
-    wall over ``repeats`` calls; building and packing are outside the timing)."""
+    wall over ``repeats`` calls; building and packing are outside the timing); ``kernel``
+    as there."""
+    _check_kernel(kernel)
     if isinstance(repeats, bool) or not isinstance(repeats, (int, np.integer)) or repeats < 1:
         raise ValueError(f"repeats = {repeats!r} must be a positive integer")
     unknown = set(kw) - {"window", "lam_band", "bounds"}
@@ -327,7 +407,7 @@ def time_native(sc: dict, ctrl: dict, model: dict, *, t_final, dt, threads=1, dt
     args = _prepare(sc, ctrl, model, t_final, dt, threads, dtype, kw.get("window"),
                     kw.get("lam_band", 0.1), kw.get("bounds", (math.pi, 100.0, 1e6)))
     *a, tag = args
-    fn = _load(tag)
+    fn = _load(tag, kernel)
     n, n_steps = a[0].shape[0], a[6]
     if n == 0:
         raise ValueError("no scenarios to time")

@@ -121,7 +121,8 @@ def baseline_speedups(baselines: dict, tp) -> list:
             for dev in devices:
                 sj = _at_batch(tp, c, "float64", dev, v["batch"])
                 if sj and v["threads"] == dev:
-                    out.append(_speedup(c, f"native C ({v['threads']} thread(s))", v["batch"],
+                    out.append(_speedup(c, f"native C {v.get('kernel', 'scalar')} "
+                                           f"({v['threads']} thread(s))", v["batch"],
                                         v["steps_per_s"], sj, dev))
         lp = res.get("loop")
         ivp = [r for r in res.get("ivp", []) if r.get("equiv_steps", 0) > 0]
@@ -259,25 +260,31 @@ def _render_header(res) -> list:
 
 def fma_table(res) -> list:
     """Per (controller, dtype, devices, batch): FMA-free and FMA throughput, and the native C
-    reference at the same batch and dtype with one thread per device, with the ratios."""
+    references (scalar and batch kernels) at the same batch and dtype with one thread per
+    device, with the ratios."""
     tp = res.get("throughput") or []
     free = {(r["controller"], r["dtype"], r["devices"], r["batch"]): r for r in rows_ok(tp, "fma-free")}
+    f256 = {(r["controller"], r["dtype"], r["devices"], r["batch"]): r for r in rows_ok(tp, "fma-256")}
     native = {}
     for c, b in ((res.get("baselines") or {}).get("controllers") or {}).items():
         for v in b.get("native", []):
-            native[(c, v["dtype"], v["threads"], v["batch"])] = v["steps_per_s"]
+            native[(c, v["dtype"], v["threads"], v["batch"], v.get("kernel", "scalar"))] = v["steps_per_s"]
+    ratio = lambda a, b: a / b if a and b else None
     out = []
     for r in rows_ok(tp):
         key = (r["controller"], r["dtype"], r["devices"], r["batch"])
         f = free.get(key)
         if not f:
             continue
-        nat = native.get(key)
+        nat, bat = native.get(key + ("scalar",)), native.get(key + ("batch",))
+        w256 = f256.get(key, {}).get("steps_per_s")
         out.append({"controller": r["controller"], "dtype": r["dtype"], "devices": r["devices"],
                     "batch": r["batch"], "fma_free": f["steps_per_s"], "fma": r["steps_per_s"],
                     "fma_over_free": r["steps_per_s"] / f["steps_per_s"], "native": nat,
-                    "free_over_native": f["steps_per_s"] / nat if nat else None,
-                    "fma_over_native": r["steps_per_s"] / nat if nat else None})
+                    "fma_256": w256,
+                    "free_over_native": ratio(f["steps_per_s"], nat),
+                    "fma_over_native": ratio(r["steps_per_s"], nat),
+                    "native_batch": bat, "fma_over_native_batch": ratio(r["steps_per_s"], bat)})
     return out
 
 
@@ -286,7 +293,8 @@ def _render_throughput(res, tp) -> list:
     rows = []
     for r in tp:
         state = r.get("error") or r.get("skipped") or ""
-        tag = {"xla-default": " (XLA default)", "fma-free": " (FMA-free)"}.get(r.get("xla"), "")
+        tag = {"xla-default": " (XLA default)", "fma-free": " (FMA-free)",
+               "fma-256": " (FMA, 256-bit)"}.get(r.get("xla"), "")
         rows.append([r["controller"] + tag,
                      r["dtype"], r["devices"], r["batch"],
                      f"{r['t_final']:g} s / {r['n_steps']}", r.get("compile_s"), r.get("median_s"),
@@ -296,17 +304,23 @@ def _render_throughput(res, tp) -> list:
                  "median [s]", "scenario-steps/s", "engine", "note"], rows) + [""]
     ft = fma_table(res)
     if ft:
-        L += ["FMA-free code (`--xla_cpu_max_isa=AVX`, the sweep CLI's default: re-simulated "
-              "trajectories have the sweep's bits) against FMA code (results still independent "
-              "of chunking and devices, `spacejax.blocks`) and the native C reference "
-              "(`benchmarks/native.py`, one thread per device), same run:", ""]
-        L += _table(["controller", "dtype", "devices", "batch", "FMA-free steps/s", "FMA steps/s",
-                     "FMA / FMA-free", "native C steps/s", "FMA-free / native", "FMA / native"],
+        fmt = lambda v, f: f.format(v) if v else "-"
+        L += ["The sweep CLI's default (FMA code, 512-bit vectors on AVX-512 CPUs; reproducible "
+              "across chunk sizes, devices, threads and `resimulate` through the padded blocks "
+              "of `spacejax.blocks`) against FMA code in XLA's 256-bit vectors, FMA-free code "
+              "(`--xla_cpu_max_isa=AVX`, `--fma-free`, the default before issue 15) and the "
+              "native C references (`benchmarks/native.py`, one thread per device: the scalar "
+              "port, and the batch kernel with SIMD lanes and polynomial trig), same run:", ""]
+        L += _table(["controller", "dtype", "devices", "batch", "FMA-free steps/s",
+                     "FMA 256-bit steps/s", "default steps/s", "default / FMA-free",
+                     "native scalar steps/s", "default / native scalar",
+                     "native batch steps/s", "default / native batch"],
                     [[x["controller"], x["dtype"], x["devices"], x["batch"], f"{x['fma_free']:.3g}",
+                      fmt(x.get("fma_256"), "{:.3g}"),
                       f"{x['fma']:.3g}", f"{x['fma_over_free']:.2f}x",
-                      f"{x['native']:.3g}" if x["native"] else "-",
-                      f"{x['free_over_native']:.2f}x" if x["native"] else "-",
-                      f"{x['fma_over_native']:.2f}x" if x["native"] else "-"] for x in ft]) + [""]
+                      fmt(x["native"], "{:.3g}"), fmt(x["fma_over_native"], "{:.2f}x"),
+                      fmt(x.get("native_batch"), "{:.3g}"),
+                      fmt(x.get("fma_over_native_batch"), "{:.2f}x")] for x in ft]) + [""]
     xs = res.get("derived", {}).get("xla_speedups", [])
     if xs:
         L += ["spacejax's XLA setting (one compiled function per rollout loop, see "
@@ -329,11 +343,16 @@ def _baseline_rows(res, bl) -> list:
             rows.append([c, "NumPy vectorised (a)", v["batch"], f"{v['t_final']:g} s", v["median_s"],
                          f"{v['steps_per_s']:.3g}", "-"])
         for v in r.get("native", []):
-            rows.append([c, f"native C, {v['dtype']}, {v['threads']} thread(s) (d)", v["batch"],
-                         f"{v['t_final']:g} s", v["batch"] * v["n_steps"] / v["steps_per_s"],
-                         f"{v['steps_per_s']:.3g}", "gcc -O3, no FMA"])
-        if r.get("native_unavailable"):
-            rows.append([c, "native C (d)", "-", "-", "-", "-", r["native_unavailable"]])
+            kernel = v.get("kernel", "scalar")
+            rows.append([c, f"native C {kernel}, {v['dtype']}, {v['threads']} thread(s) (d)",
+                         v["batch"], f"{v['t_final']:g} s",
+                         v["batch"] * v["n_steps"] / v["steps_per_s"], f"{v['steps_per_s']:.3g}",
+                         "-O3, no FMA, libm trig" if kernel == "scalar" else
+                         "-O3 -march=native, FMA, SIMD lanes, polynomial trig"])
+        for k, label in (("native_unavailable", "native C (d)"),
+                         ("native_batch_unavailable", "native C batch (d)")):
+            if r.get(k):
+                rows.append([c, label, "-", "-", "-", "-", r[k]])
         lp = r["loop"]
         rows.append([c, "per-scenario NumPy loop (b)", f"{lp['n']} x 1", f"{lp['t_final']:g} s",
                      lp["wall_s"], f"{lp['steps_per_s']:.3g}", "-"])

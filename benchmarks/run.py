@@ -98,8 +98,11 @@ SECTIONS = ("throughput", "baselines", "gradient", "compile", "tuning")
 
 #: throughput rows: "spacejax" (its XLA setting, spacejax.xla) or "xla-default" (opted out)
 XLA_MODES = ("spacejax", "xla-default")
-#: throughput rows with FMA-free code (the sweep CLI's default), measured with --compare-fma
+#: throughput rows measured with --compare-fma: FMA-free code (--fma-free, the sweep CLI's
+#: default before issue 15), and FMA code with XLA's 256-bit vectors (without the sweep
+#: CLI's 512-bit setting, spacejax.xla wide_vectors)
 FMA_FREE = "fma-free"
+FMA_256 = "fma-256"
 
 
 def _env(devices: int, xla: str = "spacejax") -> dict:
@@ -112,6 +115,11 @@ def _env(devices: int, xla: str = "spacejax") -> dict:
         from spacejax.xla import REPRODUCIBLE_FLAG
 
         flags = [f for f in flags if "xla_cpu_max_isa" not in f] + [REPRODUCIBLE_FLAG]
+    if xla == "spacejax":  # the sweep CLI's setting: 512-bit vectors where the CPU has them
+        from spacejax.xla import WIDE_VECTOR_FLAG, has_avx512
+
+        if has_avx512() and not any("xla_cpu_prefer_vector_width" in f for f in flags):
+            flags.append(WIDE_VECTOR_FLAG)
     env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={int(devices)}"])
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     env.setdefault("JAX_PLATFORMS", "cpu")
@@ -285,7 +293,8 @@ def parser():
                         "(SPACEJAX_XLA_DEFAULTS=1), for the speed-up of spacejax's XLA setting")
     p.add_argument("--compare-fma", action="store_true",
                    help="also measure throughput with FMA-free code (--xla_cpu_max_isa=AVX, the "
-                        "sweep CLI's default), beside the FMA rows and the native C reference")
+                        "sweep CLI's --fma-free) and with FMA code in XLA's 256-bit vectors, "
+                        "beside the default rows and the native C references")
     p.add_argument("--jobs", type=int, default=None,
                    help="worker processes at once (default 1; >1 only for smoke runs: they share CPUs)")
     p.add_argument("--seed", type=int, default=None)
@@ -338,7 +347,7 @@ def configure(a) -> dict:
         cfg["jobs"] = a.jobs
     cfg["engine"] = a.engine
     cfg["xla_modes"] = list(XLA_MODES if a.compare_xla else XLA_MODES[:1]) + \
-        ([FMA_FREE] if a.compare_fma else [])
+        ([FMA_FREE, FMA_256] if a.compare_fma else [])
     cfg["loss"] = a.loss
     n = cfg["throughput"]["t_final"] / cfg["dt"]
     if abs(n - round(n)) > 1e-9 or round(n) < 1:

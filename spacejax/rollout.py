@@ -256,13 +256,17 @@ DTYPES = ("float32", "float64")
 
 def check_dtype(dtype):
     """The rollout dtype (None: float64 with x64, else float32); anything but float32 and
-    float64 is refused by name."""
+    float64 is refused by name, and float64 without 64-bit JAX (it would silently run in
+    float32)."""
     try:
         d = jnp.dtype(dtype) if dtype is not None else jnp.dtype(jnp.result_type(float))
     except TypeError:
         d = None
     if d is None or d.name not in DTYPES:
         raise ValueError(f"dtype = {dtype!r} is invalid: must be one of {', '.join(DTYPES)}")
+    if d.name == "float64" and not jax.config.jax_enable_x64:
+        raise ValueError(f"dtype = {dtype!r} is invalid without 64-bit JAX (it would run in "
+                         f"float32): call jax.config.update('jax_enable_x64', True) first")
     return d
 
 

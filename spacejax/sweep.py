@@ -21,6 +21,7 @@ Scenario distributions are in :mod:`spacejax.scenarios`, envelopes in
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import sys
 import time
@@ -31,7 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import xla
-from .blocks import MIN_BLOCK, compile_for, iter_blocks, n_blocks, take_block
+from .blocks import (LANES, check_threads, compile_for, default_threads, iter_blocks, n_blocks,
+                     run_blocks, take_block)
 from .controllers import CTC, SMFTC, SMFTCGains, ctc, smftc, with_initial_state
 from .io import load_gains, write_csv_columns
 from .metrics import OK, STATUS_NAMES, SUCCESS_TOL, SUMMARY_KEYS, Metrics
@@ -101,21 +103,29 @@ def _compiled_sweep(devices, args, *, n_steps, dt, window, lam_band, bounds):
     hit = _COMPILED.get(key)
     if hit is not None:
         return hit, False
+    local = _batch_fn(n_steps=n_steps, dt=dt, window=window, lam_band=lam_band, bounds=bounds,
+                      dtype=args[2].x0.q.dtype, decimate=None)
+    compiled = compile_for(local, args, devices)
+    _COMPILED[key] = compiled
+    return compiled, True
+
+
+@functools.lru_cache(maxsize=32)
+def _batch_fn(*, n_steps, dt, window, lam_band, bounds, dtype, decimate):
+    """jit of ``(controller, nominal, lanes) -> vmap(simulate)``, each lane a scenario with
+    its own controller initial state: metrics only (decimate None: the sweep) or
+    Trajectories (resimulate). Both run in blocks of spacejax.blocks, the same lanes."""
     t_final = n_steps * dt
-    dtype = args[2].x0.q.dtype
 
     def one(sc, controller, nominal):
         controller = with_initial_state(controller, sc.lam_hat0, sc.v0)  # per scenario
         return simulate(sc.robot, controller, sc.fault, sc.reference, t_final=t_final, dt=dt,
-                        x0=sc.x0, model=nominal, metrics_only=True, window=window,
-                        lam_band=lam_band, bounds=bounds, dtype=dtype)
+                        x0=sc.x0, model=nominal, metrics_only=decimate is None,
+                        decimate=decimate or 1, window=window, lam_band=lam_band,
+                        bounds=bounds, dtype=dtype)
 
-    def local(controller, nominal, sc):
-        return jax.vmap(one, in_axes=(0, None, None))(sc, controller, nominal)
-
-    compiled = compile_for(jax.jit(local), args, devices)
-    _COMPILED[key] = compiled
-    return compiled, True
+    return jax.jit(lambda controller, nominal, sc:
+                   jax.vmap(one, in_axes=(0, None, None))(sc, controller, nominal))
 
 
 class ShortSweepWarning(UserWarning):
@@ -180,7 +190,8 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
               progress: bool | Callable = False, devices=None, dtype=None,
               window: float | None = None, lam_band: float = 0.1,
               bounds=(math.pi, 100.0, 1e6), success_tol: float = SUCCESS_TOL,
-              store=None, should_stop: Callable | None = None) -> "SweepResult":
+              store=None, should_stop: Callable | None = None,
+              threads: int | None = None) -> "SweepResult":
     """Closed-loop metrics of every scenario.
 
     Args:
@@ -189,13 +200,16 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
         ``CONTROLLERS``.
       t_final, dt: horizon and step [s] (as in :func:`~spacejax.simulate`).
       chunk_size: scenarios per single-device call (a block, :mod:`spacejax.blocks`);
-        capped at N, at least 2. The last block is padded (with copies of its last
-        scenario) and the padding dropped, so one compilation per device serves all blocks;
-        a free device takes the next block.
+        capped at N. Every call runs a multiple of ``spacejax.blocks.LANES`` lanes (the
+        block is padded with copies of its last scenario, and the padding dropped), so one
+        compilation per device serves all blocks; a free device takes the next block.
       nominal: the model the controller believes (default paper_robot()); the plant is each
         scenario's robot.
       progress: True for a progress line on stderr, or ``callback(done, total, elapsed_s)``.
       devices: devices to run the blocks on (default ``jax.local_devices()``).
+      threads: concurrent blocks per device (default: on CPU the cores this process may
+        use divided among the devices, else 1): XLA:CPU runs calls on one device
+        concurrently, so one CPU device uses every core with one compilation.
       dtype: float dtype of the rollouts (default: float64 with x64, else float32).
       window, lam_band, bounds: passed to simulate().
       success_tol: success = status ok and max over joints of rms_error_last < success_tol.
@@ -222,8 +236,9 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
     dtype = np.dtype(check_dtype(dtype))
     devices = list(jax.local_devices() if devices is None else devices)
     n_dev = len(devices)
+    threads = default_threads(devices) if threads is None else check_threads(threads)
     n = len(scenarios)
-    chunk = max(MIN_BLOCK, min(int(chunk_size), n))
+    chunk = min(int(chunk_size), n)
     n_chunks = n_blocks(n, chunk)
 
     host = _cast_float(scenarios.numpy(), dtype)
@@ -240,7 +255,7 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
     outs = [store.read(k) for k in range(start)]
     done = sum(len(o.status) for o in outs)
     for k, real, out in iter_blocks(compiled, host, n, block=chunk, devices=devices,
-                                    shared=shared, start=start):
+                                    shared=shared, start=start, threads=threads):
         if store is not None:
             store.write(k, out)
         outs.append(out)
@@ -257,6 +272,7 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
                   scenario_steps_per_s=n * n_steps / run_s)
     config = dict(controller=_controller_name(controller), t_final=float(t_final), dt=float(dt),
                   dtype=dtype.name, chunk_size=chunk, n_chunks=n_chunks, n_devices=n_dev,
+                  threads_per_device=threads,
                   devices=[str(d) for d in devices], window=window, lam_band=float(lam_band),
                   bounds=[float(b) for b in bounds], success_tol=float(success_tol))
     return SweepResult(scenarios=scenarios.numpy(), metrics=metrics, timing=timing, config=config)
@@ -389,18 +405,44 @@ class SweepResult:
 
 
 def resimulate(scenarios: Scenarios, idx, controller, *, t_final=30.0, dt=1e-3, nominal=None,
-               decimate=10, dtype=None, **kw) -> list:
-    """Full (decimated) :class:`~spacejax.Trajectory` of the scenarios at positions ``idx``,
-    run one by one with simulate() (compiled once for all of them)."""
+               decimate=10, dtype=None, window: float | None = None, lam_band: float = 0.1,
+               bounds=(math.pi, 100.0, 1e6), devices=None) -> list:
+    """Full (decimated) :class:`~spacejax.Trajectory` of the scenarios at positions ``idx``
+    (numpy leaves), in the order of ``idx``.
+
+    They run as a batch through the sweep's executor (:mod:`spacejax.blocks`: blocks of a
+    multiple of ``LANES`` lanes, one compilation), with the sweep's casts, so each
+    trajectory's metrics equal those :func:`run_sweep` gave that scenario, bit for bit, with
+    XLA's default (FMA) code as well as FMA-free (tested). Arguments as in run_sweep and
+    simulate(); ``decimate`` must divide the number of steps.
+    """
+    if not isinstance(scenarios, Scenarios):
+        raise ValueError(f"scenarios = {scenarios!r} is invalid: must be Scenarios")
     if isinstance(controller, str):
         controller = make_controller(controller)
+    idx = np.atleast_1d(np.asarray(idx))
+    idx = idx.astype(np.int64) if idx.size == 0 else idx
+    if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer) or (
+            idx.size and (idx.min() < -len(scenarios) or idx.max() >= len(scenarios))):
+        raise ValueError(f"idx = {idx!r} is invalid: must be integer positions in "
+                         f"[0, {len(scenarios)})")
+    n_steps = n_steps_for(t_final, dt)
+    if not isinstance(decimate, (int, np.integer)) or decimate < 1 or n_steps % decimate:
+        raise ValueError(f"decimate = {decimate!r} is invalid: must be a positive integer "
+                         f"dividing the number of steps ({n_steps})")
+    if idx.size == 0:
+        return []
+    window = min(5.0, float(t_final)) if window is None else float(window)
     nominal = paper_robot() if nominal is None else nominal
-    out = []
-    for i in np.atleast_1d(idx):
-        out.append(simulate(controller=scenarios.controller_for(int(i), controller),
-                            t_final=t_final, dt=dt, model=nominal,
-                            decimate=decimate, dtype=dtype, **scenarios.get(int(i)), **kw))
-    return out
+    dtype = np.dtype(check_dtype(dtype))
+    fn = _batch_fn(n_steps=n_steps, dt=float(dt), window=window, lam_band=float(lam_band),
+                   bounds=tuple(float(b) for b in bounds), dtype=dtype, decimate=int(decimate))
+    host = _cast_float(scenarios.take(idx), dtype)
+    shared = (_cast_float(controller, dtype), _cast_float(nominal, dtype))
+    devices = list(jax.local_devices() if devices is None else devices)
+    out = run_blocks(fn, host, len(idx), block=LANES, devices=devices, shared=shared,
+                     threads=default_threads(devices))
+    return [jax.tree_util.tree_map(lambda a: a[j], out) for j in range(len(idx))]
 
 
 def main(argv=None) -> int:

@@ -14,13 +14,23 @@ Settings (see docs/performance.md for the measurements):
   faster sweeps and 4x faster gradients on this project's 2-core CPU; with FMA-free code
   bit-identical to XLA's default. It changes every while loop the process compiles for CPU
   (it does nothing on GPU). ``SPACEJAX_XLA_DEFAULTS=1`` in the environment turns it off.
-* ``reproducible``: FMA-free code on x86 (``--xla_cpu_max_isa=AVX``). Whether XLA contracts
-  a*b + c into an FMA depends on fusion decisions that change with batch shape and device
-  count, and the hard-sign sliding mode amplifies last-bit differences; without FMA, sweeps
-  are bit for bit independent of chunk size, device count and one-by-one simulate() calls
-  (30-40 % slower).
-* ``cpu_devices``: ``--xla_force_host_platform_device_count=N`` host devices, so that a
-  sharded batch runs one shard per core (harmless on GPU hosts).
+* ``reproducible``: FMA-free code on x86 (``--xla_cpu_max_isa=AVX``). XLA contracts
+  a*b + c into an FMA differently for lanes that fall in a vectorised loop's scalar
+  remainder, and for a batch of one; the hard-sign sliding mode amplifies last-bit
+  differences. The sweep and the tuner pad every call to a multiple of
+  ``spacejax.blocks.LANES`` lanes, which makes them (and ``resimulate``) independent of
+  chunk size, device count and threads with FMA code; without FMA, one-by-one
+  ``simulate()`` calls agree with them too (1.2-1.6x slower). Default True here (a
+  notebook mixes both); the sweep CLI (unless ``--fma-free``) and the tuner CLI run FMA code.
+* ``wide_vectors``: ``--xla_cpu_prefer_vector_width=512`` on x86 CPUs with AVX-512 (XLA
+  prefers 256-bit vectors by default). Measured on this project's 2-core AVX-512 VM, sweep
+  of 2048 x 10 s: float32 2.8e7 -> 4.0e7 scenario-steps/s (1.4x), float64 1.4e7 -> 1.6e7;
+  chunk sizes still agree bit for bit (the blocks are padded to 16 lanes, one 512-bit
+  float32 vector). Off by default; the sweep CLI turns it on. Ignored with
+  ``reproducible`` (FMA-free code has no AVX-512).
+* ``cpu_devices``: ``--xla_force_host_platform_device_count=N`` host devices (harmless on
+  GPU hosts). Not needed for parallelism: the block executor runs a thread per core on
+  one device.
 
 A flag the user's ``XLA_FLAGS`` already sets is never overridden.
 """
@@ -32,13 +42,15 @@ import platform
 import warnings
 
 __all__ = ["configure", "cpu_count", "state", "backends_started", "SMALL_LOOP_FLAG",
-           "REPRODUCIBLE_FLAG", "OPT_OUT_ENV"]
+           "REPRODUCIBLE_FLAG", "WIDE_VECTOR_FLAG", "OPT_OUT_ENV", "has_avx512"]
 
 SMALL_LOOP_THRESHOLD = 1_000_000_000  # bytes; the rollout of 10^6 scenarios per device fits
 SMALL_LOOP_FLAG = ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold="
                    f"{SMALL_LOOP_THRESHOLD}")
 #: FMA-free code generation on x86 (AVX without FMA/AVX2)
 REPRODUCIBLE_FLAG = "--xla_cpu_max_isa=AVX"
+#: 512-bit vectors where the CPU has them (XLA:CPU prefers 256 bits)
+WIDE_VECTOR_FLAG = "--xla_cpu_prefer_vector_width=512"
 DEVICE_COUNT_KEY = "xla_force_host_platform_device_count"
 #: environment variable: "1" keeps XLA's default while-loop code (no small_loops flag)
 OPT_OUT_ENV = "SPACEJAX_XLA_DEFAULTS"
@@ -107,23 +119,48 @@ def _reproducible(started) -> str:
     return "fma-free" if why in (None, "already set") else why
 
 
+def has_avx512() -> bool:
+    """Whether this x86 CPU reports AVX-512F (Linux /proc/cpuinfo; False if unknown)."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return False
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    return "avx512f" in line.split()
+    except OSError:
+        pass
+    return False
+
+
+def _wide_vectors(started, reproducible: bool) -> str:
+    if reproducible:
+        return "fma-free code: not applied"
+    if not has_avx512():
+        return "no AVX-512: not applied"
+    why = _add(WIDE_VECTOR_FLAG, "xla_cpu_prefer_vector_width", started)
+    return "512-bit" if why in (None, "already set") else why
+
+
 def _cpu_devices(n: int, started) -> str:
     why = _add(f"--{DEVICE_COUNT_KEY}={n}", DEVICE_COUNT_KEY, started)
     return f"{n} host devices" if why in (None, "already set") else why
 
 
 def configure(*, small_loops: bool = True, reproducible: bool = True,
-              cpu_devices: int | None = None) -> dict:
+              cpu_devices: int | None = None, wide_vectors: bool = False) -> dict:
     """Add spacejax's XLA:CPU flags to ``XLA_FLAGS`` while that can still take effect.
 
     Args:
       small_loops: one compiled function per rollout loop (skipped with
         ``SPACEJAX_XLA_DEFAULTS=1``).
-      reproducible: FMA-free code on x86 (bit-for-bit reproducible sweeps).
+      reproducible: FMA-free code on x86 (one-by-one simulate() calls then agree with
+        sweeps bit for bit; sweeps and resimulate agree with each other either way).
       cpu_devices: number of host devices to ask for (None: leave the count alone).
+      wide_vectors: 512-bit vectors on AVX-512 CPUs (not with ``reproducible``).
 
     Returns a note per setting, e.g. ``{"small_loops": "applied", "reproducible":
-    "fma-free", "cpu_devices": "2 host devices"}`` (``"off"`` for a setting not asked
+    "fma-free", "cpu_devices": "2 host devices", "wide_vectors": "off"}`` (``"off"`` for a setting not asked
     for), also kept for :func:`state`. Warns (RuntimeWarning) when JAX has already started,
     since the flags can then no longer take effect.
     """
@@ -133,7 +170,8 @@ def configure(*, small_loops: bool = True, reproducible: bool = True,
     started = backends_started()
     notes = {"small_loops": _small_loops(started) if small_loops else "off",
              "reproducible": _reproducible(started) if reproducible else "off",
-             "cpu_devices": _cpu_devices(cpu_devices, started) if cpu_devices else "off"}
+             "cpu_devices": _cpu_devices(cpu_devices, started) if cpu_devices else "off",
+             "wide_vectors": _wide_vectors(started, reproducible) if wide_vectors else "off"}
     late = [k for k, v in notes.items() if "already initialised" in v]
     if late:
         warnings.warn(f"spacejax.xla.configure() was called after JAX started, so "

@@ -1,5 +1,5 @@
 """spacejax.blocks: fixed-shape blocks on every device; the same bits for any device count,
-block size and chunking with XLA's default (FMA) code generation."""
+block size and chunking, and in resimulate, with XLA's default (FMA) code generation."""
 
 from __future__ import annotations
 
@@ -47,11 +47,31 @@ def test_iter_blocks_yields_in_order_from_start_and_can_be_abandoned():
 
 
 def test_take_block_pads_with_the_last_real_lane():
-    lanes, real = blocks.take_block({"v": np.arange(5)}, 1, 3, 5)
-    assert real == 2 and lanes["v"].tolist() == [3, 4, 4]
+    lanes, real = blocks.take_block({"v": np.arange(5)}, 1, 3, 5, width=4)
+    assert real == 2 and lanes["v"].tolist() == [3, 4, 4, 4]
+    lanes, real = blocks.take_block({"v": np.arange(5)}, 1, 3, 5)  # default: LANES lanes
+    assert real == 2 and lanes["v"].tolist() == [3, 4] + [4] * (blocks.LANES - 2)
 
 
-@pytest.mark.parametrize("bad", [1, 0, -3, 2.5, True, "8"])
+def test_every_call_gets_a_multiple_of_lanes():
+    """Lanes left for a scalar remainder loop get other last bits with FMA code, so every
+    call is padded to a multiple of LANES lanes, whatever the block size."""
+    seen = []
+
+    def f(scale, x):
+        seen.append(np.shape(x))
+        return scale * np.asarray(x)
+
+    x = np.arange(37.0)
+    for block in (1, 5, 16, 17, 37):
+        out = blocks.run_blocks(f, x, 37, block=block, shared=(3.0,), devices=jax.devices()[:1])
+        np.testing.assert_array_equal(out, 3.0 * x)
+        assert all(sh[0] % blocks.LANES == 0 and sh[0] >= block for sh in seen), (block, seen)
+        seen.clear()
+    assert [blocks.padded_lanes(b) for b in (1, 16, 17, 128)] == [16, 16, 32, 128]
+
+
+@pytest.mark.parametrize("bad", [0, -3, 2.5, True, "8"])
 def test_bad_block_is_refused_with_its_name(bad):
     with pytest.raises(ValueError, match="block"):
         blocks.check_block(bad)
@@ -65,45 +85,66 @@ import spacejax as sj
 from tuning.engine import RolloutSettings, population_metrics
 from tuning.params import from_gains
 assert len(jax.local_devices()) == 2
-dist = sj.ScenarioDistribution(onset_min=0.3, onset_max=1.5, lam_hat0_min=0.5, lam_hat0_max=1.5,
-                               v0_max=0.2, dqd0_max=0.05)
-sc = sj.sample_scenarios(5, 7, dist)
+dist = sj.ScenarioDistribution(onset_min=0.3, onset_max=1.5, p_ramp=0.5, ramp_max=1.0,
+                               lam_hat0_min=0.5, lam_hat0_max=1.5, v0_max=0.2, dqd0_max=0.05)
+sc = sj.sample_scenarios(5, 37, dist)
 th0 = from_gains(sj.paper_gains(), np.array([0.05, 0.07])).theta
 th = th0 + 0.3 * np.random.default_rng(1).standard_normal((3, 8))
 out = {}
 for dtype in ("float32", "float64"):
     st = RolloutSettings(t_final=2.5, dt=2e-3, dtype=dtype)
-    out[dtype + "_d1"] = population_metrics(th, sc, [0.05, 0.07], st, devices=1)
-    out[dtype + "_d2"] = population_metrics(th, sc, [0.05, 0.07], st, devices=2)
-for cs in (2, 3, 7):
-    for nd in (1, 2):
-        r = sj.run_sweep(sc, t_final=2.5, dt=2e-3, chunk_size=cs, devices=jax.local_devices()[:nd])
-        for k, v in r.metrics._asdict().items():
-            out[f"sweep_{cs}_{nd}_{k}"] = np.asarray(v)
+    out[dtype + "_d1"] = population_metrics(th, sc.take(np.arange(7)), [0.05, 0.07], st, devices=1)
+    out[dtype + "_d2"] = population_metrics(th, sc.take(np.arange(7)), [0.05, 0.07], st, devices=2)
+    # chunk sizes whose blocks used to leave lanes to a scalar remainder loop (9, 13)
+    for cs in (1, 9, 13, 37):
+        for nd in (1, 2):
+            r = sj.run_sweep(sc, t_final=2.5, dt=2e-3, chunk_size=cs, dtype=dtype,
+                             devices=jax.local_devices()[:nd])
+            for k, v in r.metrics._asdict().items():
+                out[f"sweep_{dtype}_{cs}_{nd}_{k}"] = np.asarray(v)
+    idx = np.array([36, 8, 12, 0, 25, 21, 17, 9, 1, 2, 3, 4, 5, 6, 7, 10, 11, 13, 14])
+    for nd in (1, 2):  # 19 trajectories: two blocks
+        trs = sj.resimulate(sc, idx, "smftc", t_final=2.5, dt=2e-3, decimate=5, dtype=dtype,
+                            devices=jax.local_devices()[:nd])
+        for k in sj.Metrics._fields:
+            out[f"resim_{dtype}_{nd}_{k}"] = np.stack([np.asarray(getattr(t.metrics, k)) for t in trs])
+    out["idx"] = idx
 np.savez(sys.argv[1], **out)
 """
 
 
 @pytest.mark.slow
-def test_same_bits_for_any_device_count_and_block_size_with_fma(tmp_path):
-    """XLA's default code generation (FMA on, no FMA-free flag), two host devices: the
-    tuner's population terms and the sweep's metrics are bit-identical on 1 and 2 devices
-    and for every chunk size."""
-    env = {**os.environ, "JAX_PLATFORMS": "cpu",
-           "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+@pytest.mark.parametrize("vectors", ["default", "wide"])
+def test_same_bits_for_any_device_count_and_block_size_with_fma(tmp_path, vectors):
+    """XLA's default code generation (FMA on, no FMA-free flag), two host devices, XLA's
+    256-bit vectors and the sweep CLI's 512-bit ones (spacejax.xla, on AVX-512 CPUs): the
+    tuner's population terms are bit-identical on 1 and 2 devices; the sweep's metrics for
+    every chunk size and device count; and resimulate's trajectories have the sweep's
+    metrics, float32 and float64."""
+    from spacejax import xla
+
+    if vectors == "wide" and not xla.has_avx512():
+        pytest.skip("no AVX-512 on this CPU")
+    flags = "--xla_force_host_platform_device_count=2"
+    flags += " " + xla.WIDE_VECTOR_FLAG if vectors == "wide" else ""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": flags,
            "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     out = tmp_path / "r.npz"
     p = subprocess.run([sys.executable, "-c", _TWO, str(out)], env=env, cwd=ROOT,
                        capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
     r = np.load(out)
+    import spacejax as sj
+
     for dtype in ("float32", "float64"):
         assert np.isfinite(r[dtype + "_d1"]).any()
         np.testing.assert_array_equal(r[dtype + "_d1"], r[dtype + "_d2"], err_msg=dtype)
-    names = sorted({k.split("_", 3)[3] for k in r.files if k.startswith("sweep_")})
-    for name in names:
-        base = r[f"sweep_2_1_{name}"]
-        for cs in (2, 3, 7):
+        for name in sj.Metrics._fields:
+            base = r[f"sweep_{dtype}_37_1_{name}"]
+            for cs in (1, 9, 13, 37):
+                for nd in (1, 2):
+                    np.testing.assert_array_equal(r[f"sweep_{dtype}_{cs}_{nd}_{name}"], base,
+                                                  err_msg=f"{dtype} {name} chunk {cs} devices {nd}")
             for nd in (1, 2):
-                np.testing.assert_array_equal(r[f"sweep_{cs}_{nd}_{name}"], base,
-                                              err_msg=f"{name} chunk {cs} devices {nd}")
+                np.testing.assert_array_equal(r[f"resim_{dtype}_{nd}_{name}"], base[r["idx"]],
+                                              err_msg=f"resimulate {dtype} {name} devices {nd}")

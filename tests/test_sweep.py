@@ -142,21 +142,18 @@ def test_sweep_rows_equal_one_by_one_simulate(scenarios, result):
 
 
 def test_chunk_size_does_not_change_results(scenarios, result):
-    small = sw.run_sweep(scenarios, "smftc", t_final=T, dt=DT, chunk_size=1)  # 2 per device
-    # positive control for the n_compiles == 0 below: a chunk shape no other test in this
-    # process uses is compiled afresh
+    sw._COMPILED.clear()  # positive control for the n_compiles == 0 below
+    small = sw.run_sweep(scenarios, "smftc", t_final=T, dt=DT, chunk_size=1)
     assert small.timing["n_compiles"] == 1
     assert small.metrics.rms_error.shape == result.metrics.rms_error.shape == (6, 2)
-    assert small.config["chunk_size"] == 2 * len(jax.local_devices())
-    assert small.config["n_chunks"] == -(-6 // small.config["chunk_size"])
-    # bit for bit, except max_momentum: it is zero up to rounding (~1e-14 kg m^2/s), and with
-    # FMA code generation LLVM contracts its sum differently in vector and scalar loops
-    # (2 vs 3 scenarios per device); FMA-free code is bit for bit there too (_TWO_DEVICES)
-    _metrics_equal(result.metrics, small.metrics, momentum_atol=1e-13)
+    assert small.config["chunk_size"] == 1 and small.config["n_chunks"] == 6
+    # bit for bit, max_momentum included (zero up to rounding, ~1e-14 kg m^2/s, the most
+    # sensitive sum): every call runs a multiple of blocks.LANES lanes
+    _metrics_equal(result.metrics, small.metrics)
     calls = []
     again = sw.run_sweep(scenarios, "smftc", t_final=T, dt=DT, chunk_size=4,
                          progress=lambda done, total, s: calls.append((done, total)))
-    assert again.timing["n_compiles"] == 0  # same chunk shape: compiled once, reused
+    assert again.timing["n_compiles"] == 0  # same padded shape (16 lanes): compiled once
     assert calls == [(4, 6), (6, 6)]
     _metrics_equal(result.metrics, again.metrics)
 
@@ -171,7 +168,7 @@ _TWO_DEVICES = textwrap.dedent("""
     sc = sw.sample_scenarios(7, 6, dist)
     two = sw.run_sweep(sc, "smftc", t_final=2.0, dt=4e-3, chunk_size=4)
     one = sw.run_sweep(sc, "smftc", t_final=2.0, dt=4e-3, chunk_size=4, devices=devs[:1])
-    small = sw.run_sweep(sc, "smftc", t_final=2.0, dt=4e-3, chunk_size=1)  # 2 per device
+    small = sw.run_sweep(sc, "smftc", t_final=2.0, dt=4e-3, chunk_size=1)
     assert two.config["n_devices"] == 2 and one.config["n_devices"] == 1
     np.savez(sys.argv[1], **{"two_" + k: v for k, v in two.metrics._asdict().items()},
              **{"one_" + k: v for k, v in one.metrics._asdict().items()},
@@ -260,9 +257,13 @@ def test_resimulate_worst_gives_full_trajectories_with_the_sweep_metrics(result)
     w = result.worst(1)
     (traj,) = sw.resimulate(result.scenarios, w, "smftc", t_final=T, dt=DT, decimate=20)
     assert traj.t.shape == (int(round(T / DT)) // 20,) and traj.q.shape == (traj.t.size, 3)
-    for name, a, b in zip(sj.Metrics._fields, traj.metrics, result.metrics):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b)[w[0]], rtol=1e-10, atol=1e-12,
-                                   err_msg=name)
+    # bit for bit, with this process's (FMA) code: the same blocks as the sweep
+    _metrics_equal(traj.metrics, result.metrics, idx_a=(), idx_b=w[0])
+    with pytest.raises(ValueError, match="decimate"):
+        sw.resimulate(result.scenarios, w, "smftc", t_final=T, dt=DT, decimate=7)
+    with pytest.raises(ValueError, match="idx"):
+        sw.resimulate(result.scenarios, [len(result)], "smftc", t_final=T, dt=DT)
+    assert sw.resimulate(result.scenarios, [], "smftc", t_final=T, dt=DT) == []
 
 
 def test_envelope_onset_grid():
@@ -631,3 +632,22 @@ def test_block_csv_writer_writes_the_text_of_a_row_by_row_dictwriter(result, tmp
     ref = (tmp_path / "ref.csv").read_bytes()
     assert ref == (tmp_path / "cols.csv").read_bytes() == (tmp_path / "rows.csv").read_bytes()
     assert ref.count(b"\n") == len(result) + 1
+
+
+def test_float64_without_x64_is_refused_not_run_in_float32():
+    """Without jax_enable_x64 a float64 rollout would silently run in float32."""
+    code = textwrap.dedent("""
+        import spacejax as sj
+        try:
+            sj.run_sweep(sj.sample_scenarios(0, 2), t_final=0.1, dt=1e-2, dtype="float64")
+        except ValueError as e:
+            print("refused:", e)
+        sj.run_sweep(sj.sample_scenarios(0, 2), t_final=0.1, dt=1e-2, dtype="float32")
+        print("float32 ok")
+    """)
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    p = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "refused: dtype = 'float64' is invalid without 64-bit JAX" in p.stdout
+    assert "float32 ok" in p.stdout

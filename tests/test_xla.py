@@ -70,7 +70,8 @@ def test_configure_adds_the_flag_to_a_clean_environment():
     r = _report()
     assert r["state"] == "applied"
     assert r["flags"].split() == [xla.SMALL_LOOP_FLAG]
-    assert r["notes"] == {"small_loops": "applied", "reproducible": "off", "cpu_devices": "off"}
+    assert r["notes"] == {"small_loops": "applied", "reproducible": "off", "cpu_devices": "off",
+                          "wide_vectors": "off"}
     assert r["warnings"] == []
 
 
@@ -79,13 +80,30 @@ def test_configure_adds_the_flag_to_a_clean_environment():
 def test_configure_all_settings_and_respects_user_flags():
     r = _report(kw="cpu_devices=3")
     assert r["notes"] == {"small_loops": "applied", "reproducible": "fma-free",
-                          "cpu_devices": "3 host devices"}
+                          "cpu_devices": "3 host devices", "wide_vectors": "off"}
     assert r["flags"].split() == [xla.SMALL_LOOP_FLAG, xla.REPRODUCIBLE_FLAG,
                                   "--xla_force_host_platform_device_count=3"]
     mine = "--xla_cpu_max_isa=AVX2 --xla_force_host_platform_device_count=1"
     r = _report(kw="cpu_devices=3", XLA_FLAGS=mine)
     assert r["notes"]["reproducible"] == r["notes"]["cpu_devices"] == "user XLA_FLAGS: not applied"
     assert r["flags"].split() == mine.split() + [xla.SMALL_LOOP_FLAG]
+
+
+def test_wide_vectors_only_with_avx512_and_never_with_fma_free_code():
+    r = _report(kw="reproducible=False, wide_vectors=True")
+    if xla.has_avx512():
+        assert r["notes"]["wide_vectors"] == "512-bit"
+        assert xla.WIDE_VECTOR_FLAG in r["flags"].split()
+    else:
+        assert r["notes"]["wide_vectors"] == "no AVX-512: not applied"
+        assert xla.WIDE_VECTOR_FLAG not in r["flags"].split()
+    r = _report(kw="reproducible=True, wide_vectors=True")
+    assert r["notes"]["wide_vectors"] == "fma-free code: not applied"
+    assert xla.WIDE_VECTOR_FLAG not in r["flags"].split()
+    r = _report(kw="reproducible=False, wide_vectors=True",
+                XLA_FLAGS="--xla_cpu_prefer_vector_width=256")
+    if xla.has_avx512():
+        assert r["notes"]["wide_vectors"] == "user XLA_FLAGS: not applied"
 
 
 def test_configure_rejects_a_bad_device_count():
@@ -167,4 +185,5 @@ def test_paper_cli_applies_its_setting(tmp_path):
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     cfg = json.loads((out / "metrics.json").read_text())["config"]
-    assert cfg["xla"] == {"small_loops": "applied", "reproducible": "off", "cpu_devices": "off"}
+    assert cfg["xla"] == {"small_loops": "applied", "reproducible": "off", "cpu_devices": "off",
+                          "wide_vectors": "off"}

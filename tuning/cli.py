@@ -75,8 +75,8 @@ def parser():
     a("--v0", dest="v0_max", type=float, default=None,
       help=f"per-scenario v(0) in [-V0, V0] (default {d.v0_max:g})")
     a("--cpu-devices", type=int, default=None,
-      help="host devices to shard the rollouts over (default: the usable cores); the result "
-           "does not depend on it")
+      help="host devices to run the rollouts on (default 1: one device with a thread per "
+           "usable core, compiled once); the result does not depend on it")
     a("--quiet", action="store_true", help="no progress line")
     g = p.add_argument_group("goals (ratios to the paper's gains on the same scenarios)")
     gd = d.goals
@@ -218,10 +218,10 @@ def main(argv=None) -> int:
         return 2
     except SystemExit as e:  # --help
         return int(e.code or 0)
-    n_dev = a.cpu_devices or cores
-    # before JAX starts: one function per rollout loop, one host device per core; XLA's
-    # default (FMA) code: the fixed-shape blocks of spacejax.blocks make the result
-    # independent of the device count without FMA-free code
+    n_dev = a.cpu_devices or 1
+    # before JAX starts: one function per rollout loop; one host device with a thread per
+    # core unless --cpu-devices (spacejax.blocks); XLA's default (FMA) code: the
+    # fixed-shape blocks make the result independent of the device count and threads
     notes = xla.configure(small_loops=True, reproducible=False,
                           cpu_devices=n_dev if n_dev > 1 else None)
     return _run(a, config, notes)

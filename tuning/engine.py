@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import spacejax as sj
-from spacejax.blocks import MIN_BLOCK, run_blocks
+from spacejax.blocks import MIN_BLOCK, default_threads, run_blocks
 from spacejax.controllers import DEFAULT_LAM_HAT0, DEFAULT_V0
 
 from .params import N_THETA, to_gains
@@ -129,8 +129,9 @@ def _run(kind, thetas, batch, delta, settings, devices):
     th, sc = _flat_args(thetas, batch, dt)
     m = th.shape[0]
     block = min(BLOCK, max(MIN_BLOCK, m))  # a function of the call's size, not of the devices
+    devs = _devices(devices)
     return run_blocks(_compiled(settings, kind), (th,) + tuple(sc), m, block=block,
-                      devices=_devices(devices), shared=(np.asarray(delta, dt),))
+                      devices=devs, shared=(np.asarray(delta, dt),), threads=default_threads(devs))
 
 
 def population_metrics(thetas, batch, delta, settings: RolloutSettings, *,

@@ -66,7 +66,8 @@ def check_out(out: str, *, force: bool, resume: bool) -> None:
 
 
 def check_cpu_devices(n, cores: int) -> None:
-    """``--cpu-devices``: None (one per core) or 1 .. cores; more is refused, not clamped."""
+    """``--cpu-devices``: None (one device, a thread per core) or 1 .. cores; more is
+    refused, not clamped."""
     if n is None:
         return
     if n < 1:

@@ -69,13 +69,16 @@ def _parser():
     p.add_argument("--grid-size", type=int, default=10, help="grid cells per axis (default 10)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--cpu-devices", type=int, default=None,
-                   help="host devices to run the chunks on (CPU; default: the number "
-                        "of cores this process may use; 1: one device)")
+                   help="host devices to run the chunks on (CPU; default 1: one device "
+                        "with a thread per usable core, compiled once; N: N devices, "
+                        "cores/N threads each); the results do not depend on it")
+    p.add_argument("--fma-free", action="store_true",
+                   help=f"add {REPRODUCIBLE_XLA_FLAG} to XLA_FLAGS: FMA-free code, 1.2-1.6x "
+                        f"slower on CPU; results then also equal one-by-one simulate() "
+                        f"calls (without it they already do not depend on chunking or "
+                        f"device count, and resimulated worst cases equal the sweep)")
     p.add_argument("--allow-fma", action="store_true",
-                   help=f"do not add {REPRODUCIBLE_XLA_FLAG} to XLA_FLAGS (1.2-1.6x faster on "
-                        f"CPU; results still do not depend on chunking or device count, but "
-                        f"resimulated trajectories then differ from the sweep in the last "
-                        f"bits, amplified by the sliding mode)")
+                   help="FMA code: the default now (kept for old scripts)")
     d = ScenarioDistribution()
     g = p.add_argument_group("scenario distribution")
     g.add_argument("--p-fail", help=f"P(0, 1, 2 joints fail), e.g. 0.1,0.4,0.5 (default "
@@ -161,6 +164,8 @@ def _check_args(a):
     check_cpu_devices(a.cpu_devices, xla.cpu_count())
     if a.resume and a.force:
         raise ValueError("--resume and --force exclude each other")
+    if a.fma_free and a.allow_fma:
+        raise ValueError("--fma-free and --allow-fma exclude each other")
     if a.worst_key not in Metrics._fields:
         raise ValueError(f"--worst-key {a.worst_key!r} is invalid: must be one of "
                          f"{', '.join(Metrics._fields)}")
@@ -240,19 +245,21 @@ def main(argv=None) -> int:
         return 2
     except SystemExit as e:  # --help
         return int(e.code or 0)
-    # before JAX starts: one function per rollout loop, one device per core, FMA-free code
-    # (so that a resimulated trajectory has the sweep's bits: trajectory mode is another
-    # program, which XLA contracts into FMAs differently)
-    notes = xla.configure(small_loops=True, reproducible=not a.allow_fma,
-                          cpu_devices=a.cpu_devices or xla.cpu_count())
+    # before JAX starts: one function per rollout loop; one host device with a thread per
+    # core unless --cpu-devices (spacejax.blocks, compiled once); XLA's default
+    # (FMA) code unless --fma-free: the blocks of spacejax.blocks give every scenario the
+    # same bits in the sweep and in resimulate whatever the chunking and the devices
+    notes = xla.configure(small_loops=True, reproducible=a.fma_free, wide_vectors=True,
+                          cpu_devices=a.cpu_devices if (a.cpu_devices or 1) > 1 else None)
     return _run(a, dist, gains, controller, notes)
 
 
 def _config(a, dist, controller, notes) -> dict:
     return {"n": a.n, "seed": a.seed, "controller": a.controller, "t_final": a.t_final,
             "dt": a.dt, "dtype": a.dtype, "chunk_size": a.chunk_size,
-            "cpu_codegen": "fma allowed" if a.allow_fma else notes["reproducible"],
+            "cpu_codegen": notes["reproducible"] if a.fma_free else "fma allowed",
             "cpu_devices": notes["cpu_devices"], "xla_small_loop_kernels": notes["small_loops"],
+            "cpu_vectors": notes["wide_vectors"],
             "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "gains": gains_dict(controller.gains) if hasattr(controller, "gains") else None,
             "distribution": dist.to_dict()}
