@@ -372,6 +372,29 @@ def test_cli_shards_over_requested_cpu_devices(tmp_path):
     assert sj.xla.SMALL_LOOP_FLAG in s["config"]["xla_flags"].split()
 
 
+def test_cli_default_csv_is_byte_identical_across_chunks_devices_and_resimulates_exactly(tmp_path):
+    """The sweep CLI's default (FMA code, 512-bit vectors where the CPU has them): the CSV
+    is byte for byte the same for chunk sizes 5, 16, 37 on 1 and 2 host devices, and the
+    worst cases, re-simulated in full, have exactly the sweep's metrics."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    base = ["--n", "40", "--t-final", "1", "--dt", "2e-3", "--worst", "3", "--quiet",
+            "--onset-min", "0.2", "--onset-max", "0.8", "--seed", "3"]
+    csvs = {}
+    for chunk, dev in (("5", "1"), ("16", "2"), ("37", "1")):
+        out = tmp_path / f"c{chunk}_d{dev}"
+        r = subprocess.run([sys.executable, "-m", "spacejax.sweep", *base, "--chunk-size", chunk,
+                            "--cpu-devices", dev, "--out", str(out)],
+                           capture_output=True, text=True, env=env, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+        s = json.loads((out / "summary.json").read_text())
+        assert s["config"]["cpu_codegen"] == "fma allowed"
+        assert [w["resim_metrics_equal"] for w in s["worst"]["cases"]] == [True] * 3
+        csvs[(chunk, dev)] = (out / "scenarios.csv").read_bytes()
+    first = next(iter(csvs.values()))
+    assert first.count(b"\n") == 41
+    assert all(v == first for v in csvs.values()), [k for k, v in csvs.items() if v != first]
+
+
 def test_cli_existing_out_dir_needs_force(tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()

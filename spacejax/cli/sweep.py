@@ -207,9 +207,11 @@ def _worst_cases(a, res, controller, worst):
         for f in ("t", "q", "qd", "tau", "S", "lam", "lam_hat", "e"):
             npz[f"{rank}_{f}"] = np.asarray(getattr(tr, f))
         npz[f"{rank}_index"] = np.asarray(r["index"])
+        same = all(np.array_equal(np.asarray(a), np.asarray(b)[int(i)], equal_nan=True)
+                   for a, b in zip(tr.metrics, res.metrics))
         info.append({"rank": rank, "position": int(i), **r,
                      "resim_status": STATUS_NAMES[int(tr.status)],
-                     "resim_t_fail": float(tr.t_fail)})
+                     "resim_t_fail": float(tr.t_fail), "resim_metrics_equal": bool(same)})
     write_npz(os.path.join(a.out, "worst_trajectories.npz"), npz)
     r0 = worst_rows[0]
     title = (f"worst by {a.worst_key}: scenario #{r0['index']} ({r0['status_name']}), "
