@@ -5,7 +5,9 @@ A batch of N independent lanes (scenarios, or candidate x scenario pairs) is cut
 blocks of ``block`` lanes. Every call gets a multiple of :data:`LANES` lanes: a block is
 padded with copies of its last real lane (and the padding dropped). Every block runs
 through **one** single-device program (``jax.jit`` of the caller's vmapped function), and
-the blocks are spread over the devices by one host thread per device.
+the blocks are spread over the devices by ``threads`` host threads per device (XLA:CPU
+runs calls on one device concurrently, so one CPU device with a thread per core needs
+one compilation where a device per core needs one each).
 
 Why not ``shard_map`` over a mesh: measured on XLA:CPU with FMA contraction on, the SPMD
 program that ``shard_map`` compiles changes the last bits of 84 % of the lanes against the
