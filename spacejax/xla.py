@@ -42,7 +42,8 @@ import platform
 import warnings
 
 __all__ = ["configure", "cpu_count", "state", "backends_started", "SMALL_LOOP_FLAG",
-           "REPRODUCIBLE_FLAG", "WIDE_VECTOR_FLAG", "OPT_OUT_ENV", "has_avx512"]
+           "REPRODUCIBLE_FLAG", "WIDE_VECTOR_FLAG", "OPT_OUT_ENV", "has_avx512",
+           "use_compile_cache"]
 
 SMALL_LOOP_THRESHOLD = 1_000_000_000  # bytes; the rollout of 10^6 scenarios per device fits
 SMALL_LOOP_FLAG = ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold="
@@ -180,3 +181,29 @@ def configure(*, small_loops: bool = True, reproducible: bool = True,
     _STATE.clear()
     _STATE.update(notes)
     return dict(notes)
+
+
+#: programs that compile faster than this are not written to the persistent cache [s]
+CACHE_MIN_COMPILE_S = 0.5
+
+
+def use_compile_cache(path) -> str:
+    """Use JAX's persistent compilation cache in the folder ``path`` (created if missing):
+    a later process compiling the same program with the same XLA flags loads it instead
+    (measured on the 2-core VM: a sweep block 2.4 s -> 0.16 s). Programs compiling in
+    under :data:`CACHE_MIN_COMPILE_S` are not stored. Safe to call after JAX started (it is
+    a JAX option, not an XLA flag). Returns the absolute path; ValueError if the folder
+    cannot be created or written."""
+    import jax
+
+    p = os.path.abspath(os.path.expanduser(os.fspath(path)))
+    try:
+        os.makedirs(p, exist_ok=True)
+        ok = os.access(p, os.W_OK | os.X_OK)
+    except OSError as e:
+        raise ValueError(f"compile cache {path!r}: cannot create it ({e.strerror})") from None
+    if not ok:
+        raise ValueError(f"compile cache {path!r}: not writable")
+    jax.config.update("jax_compilation_cache_dir", p)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+    return p

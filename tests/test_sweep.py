@@ -395,6 +395,28 @@ def test_cli_default_csv_is_byte_identical_across_chunks_devices_and_resimulates
     assert all(v == first for v in csvs.values()), [k for k, v in csvs.items() if v != first]
 
 
+def test_cli_compile_cache_is_filled_and_changes_no_result(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    cache = tmp_path / "cache"
+    base = [sys.executable, "-m", "spacejax.sweep", "--n", "6", "--t-final", "0.4", "--worst",
+            "0", "--quiet"]
+    runs = []
+    for k, extra in enumerate((["--compile-cache", str(cache)], ["--compile-cache", str(cache)],
+                               [])):
+        out = tmp_path / f"o{k}"
+        r = subprocess.run(base + ["--out", str(out)] + extra, capture_output=True, text=True,
+                           env=env, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+        runs.append(out)
+        if k == 0:
+            assert any(cache.iterdir())  # the sweep's program was stored
+    s = json.loads((runs[1] / "summary.json").read_text())
+    assert s["config"]["compile_cache"] == str(cache)
+    assert json.loads((runs[2] / "summary.json").read_text())["config"]["compile_cache"] is None
+    csv = [(o / "scenarios.csv").read_bytes() for o in runs]
+    assert csv[0] == csv[1] == csv[2]
+
+
 def test_cli_existing_out_dir_needs_force(tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()
@@ -564,6 +586,7 @@ def test_force_removes_only_this_commands_outputs(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv", [["--out", "/proc/spacejax-test/o"], ["--cpu-devices", "4096"],
+                                  ["--compile-cache", "/proc/spacejax-test/cache"],
                                   ["--resume", "--force"]])
 def test_unusable_out_or_devices_get_one_line_before_any_work(argv, tmp_path, capsys):
     if "--out" not in argv:

@@ -77,6 +77,9 @@ def parser():
     a("--cpu-devices", type=int, default=None,
       help="host devices to run the rollouts on (default 1: one device with a thread per "
            "usable core, compiled once); the result does not depend on it")
+    a("--compile-cache", metavar="DIR", default=None,
+      help="keep compiled programs in DIR (JAX's persistent cache): a later run with the "
+           "same settings skips most compilation; the result does not depend on it")
     a("--quiet", action="store_true", help="no progress line")
     g = p.add_argument_group("goals (ratios to the paper's gains on the same scenarios)")
     gd = d.goals
@@ -212,6 +215,8 @@ def main(argv=None) -> int:
 
         cores = xla.cpu_count()
         check_cpu_devices(a.cpu_devices, cores)
+        if a.compile_cache is not None:  # a JAX option (not an XLA flag): may be set now
+            a.compile_cache = xla.use_compile_cache(a.compile_cache)
         check_out(a.out, force=a.force, resume=a.resume)
     except ValueError as e:  # spacejax.cli.common.UsageError included
         print(error_line(PROG, e), file=sys.stderr)
@@ -224,6 +229,7 @@ def main(argv=None) -> int:
     # fixed-shape blocks make the result independent of the device count and threads
     notes = xla.configure(small_loops=True, reproducible=False,
                           cpu_devices=n_dev if n_dev > 1 else None)
+    notes["compile_cache"] = a.compile_cache
     return _run(a, config, notes)
 
 

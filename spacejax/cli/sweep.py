@@ -77,6 +77,9 @@ def _parser():
                         f"slower on CPU; results then also equal one-by-one simulate() "
                         f"calls (without it they already do not depend on chunking or "
                         f"device count, and resimulated worst cases equal the sweep)")
+    p.add_argument("--compile-cache", metavar="DIR", default=None,
+                   help="keep compiled programs in DIR (JAX's persistent cache): a later run "
+                        "with the same shapes and flags skips most of the ~3 s compile")
     p.add_argument("--allow-fma", action="store_true",
                    help="FMA code: the default now (kept for old scripts)")
     d = ScenarioDistribution()
@@ -188,6 +191,8 @@ def _check_args(a):
     if a.resume and not os.path.isfile(os.path.join(a.out, CHUNKS, MANIFEST)):
         raise ValueError(f"--resume: {a.out} holds no interrupted sweep "
                          f"({CHUNKS}/{MANIFEST} is missing)")
+    if a.compile_cache is not None:  # a JAX option (not an XLA flag): may be set now
+        a.compile_cache = xla.use_compile_cache(a.compile_cache)
     check_out(a.out, force=a.force, resume=a.resume)  # last: creates --out
     return dist, gains, controller
 
@@ -261,7 +266,7 @@ def _config(a, dist, controller, notes) -> dict:
             "dt": a.dt, "dtype": a.dtype, "chunk_size": a.chunk_size,
             "cpu_codegen": notes["reproducible"] if a.fma_free else "fma allowed",
             "cpu_devices": notes["cpu_devices"], "xla_small_loop_kernels": notes["small_loops"],
-            "cpu_vectors": notes["wide_vectors"],
+            "cpu_vectors": notes["wide_vectors"], "compile_cache": a.compile_cache,
             "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "gains": gains_dict(controller.gains) if hasattr(controller, "gains") else None,
             "distribution": dist.to_dict()}
@@ -271,7 +276,7 @@ def _manifest(config: dict) -> dict:
     """What the chunks are the results of: the options that change any result bit (not the
     device count, which does not)."""
     keep = ("n", "seed", "controller", "t_final", "dt", "dtype", "chunk_size", "cpu_codegen",
-            "gains", "distribution")
+            "cpu_vectors", "gains", "distribution")
     return {k: config[k] for k in keep}
 
 
