@@ -1,6 +1,6 @@
 """Shipped tuned gains against the paper's beyond the training distribution.
 
-    python examples/robustness_check.py [--gains default] [--n 1000] [--seed 777]
+    python examples/robustness_check.py [--gains default] [--n 1000] [--seed 777] [--lam-bounds LO,HI]
 
 Scores the gains (a tuner's tuned_gains.json, or "default" for the shipped result) and the
 paper's gains on the same scenarios of three distributions (the tuner's training one, the
@@ -21,6 +21,8 @@ def main(argv=None) -> int:
     p.add_argument("--gains", default="default")
     p.add_argument("--n", type=int, default=1000)
     p.add_argument("--seed", type=int, default=777)
+    p.add_argument("--lam-bounds", default=None, metavar="LO,HI",
+                   help="lam_hat projection for both gain sets (default: the gains file's)")
     a = p.parse_args(argv)
     xla.configure(reproducible=False, cpu_devices=xla.cpu_count())  # the tuner's setting
     import jax
@@ -40,7 +42,10 @@ def main(argv=None) -> int:
     theta = np.array([doc["theta"][n] for n in THETA_NAMES])
     delta = np.asarray(doc["constraint"]["delta"])
     paper = from_gains(sj.paper_gains(), delta).theta
-    settings = RolloutSettings(t_final=30.0, dt=1e-3, dtype="float64")
+    bounds = (tuple(float(x) for x in a.lam_bounds.split(",")) if a.lam_bounds else
+              tuple(doc.get("controller", {}).get("lam_bounds", (0.1, 2.0))))
+    settings = RolloutSettings(t_final=30.0, dt=1e-3, dtype="float64", lam_bounds=bounds)
+    print(f"lam_hat projection {bounds}")
     train = dict(TRAIN_DIST, lam_hat0_min=LAM_HAT0_RANGE[0], lam_hat0_max=LAM_HAT0_RANGE[1],
                  v0_max=V0_MAX)
     broad = dict(onset_min=1.0, onset_max=24.0, p_ramp=0.7, ramp_max=10.0, dqd0_max=0.1,

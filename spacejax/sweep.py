@@ -68,11 +68,14 @@ def shard_batch(f, mesh, in_specs, out_specs):
     return _shard_map(f, mesh=mesh, in_specs=in_specs, out_specs=out_specs, **_SHARD_MAP_CHECK)
 
 
-def make_controller(name: str, gains: SMFTCGains | None = None):
-    """``"smftc"`` (projected lam_hat, the default), ``"smftc-literal"`` (eq. (20) as
-    printed, lam_bounds=None) or ``"ctc"`` (computed torque, eq. (37))."""
+def make_controller(name: str, gains: SMFTCGains | None = None, *, lam_bounds=None):
+    """``"smftc"`` (projected lam_hat, the default; ``lam_bounds`` (lo, hi), default
+    (0.1, 2.0)), ``"smftc-literal"`` (eq. (20) as printed, lam_bounds=None) or ``"ctc"``
+    (computed torque, eq. (37))."""
+    if lam_bounds is not None and name != "smftc":
+        raise ValueError(f"lam_bounds apply only to the projected smftc, not to {name!r}")
     if name == "smftc":
-        return smftc(gains)
+        return smftc(gains) if lam_bounds is None else smftc(gains, lam_bounds=tuple(lam_bounds))
     if name == "smftc-literal":
         return smftc(gains, lam_bounds=None)
     if name == "ctc":

@@ -417,6 +417,28 @@ def test_cli_compile_cache_is_filled_and_changes_no_result(tmp_path):
     assert csv[0] == csv[1] == csv[2]
 
 
+def test_cli_lam_bounds_come_from_the_gains_file_unless_given(tmp_path, capsys):
+    g = sj.paper_gains()
+    gains = tmp_path / "g.json"
+    gains.write_text(json.dumps({"gains": {k: float(getattr(g, k)) for k in GAIN_FIELDS},
+                                 "controller": {"lam_bounds": [0.02, 2.0]}}))
+    base = ["--n", "2", "--t-final", "0.2", "--worst", "0", "--quiet", "--gains", str(gains)]
+    for extra, want in (([], [0.02, 2.0]), (["--lam-bounds", "0.05,1.5"], [0.05, 1.5])):
+        out = tmp_path / f"o{len(extra)}"
+        assert sw.main(base + extra + ["--out", str(out)]) == 0
+        assert json.loads((out / "summary.json").read_text())["config"]["lam_bounds"] == want
+    out = tmp_path / "plain"
+    assert sw.main(["--n", "2", "--t-final", "0.2", "--worst", "0", "--quiet", "--out", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text())["config"]["lam_bounds"] == [0.1, 2.0]
+    capsys.readouterr()
+    for bad in (["--lam-bounds", "0.3,0.1"], ["--lam-bounds", "x"],
+                ["--controller", "smftc-literal", "--lam-bounds", "0.02,2"]):
+        rc = sw.main(["--n", "2", "--t-final", "0.2", "--out", str(tmp_path / "bad")] + bad)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and "--lam-bounds" in err[0], err
+    assert not (tmp_path / "bad").exists()
+
+
 def test_cli_existing_out_dir_needs_force(tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()

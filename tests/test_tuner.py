@@ -186,7 +186,8 @@ def _cli(args, **kw):
 @pytest.mark.parametrize("extra", [["--budget", "0"], ["--method", "adam"],
                                    ["--lam-hat0", "1,x"], ["--max-tau", "-1"],
                                    ["--minibatch", "7"], ["--cpu-devices", "999"],
-                                   ["--t-final", "nan"]])
+                                   ["--t-final", "nan"], ["--lam-bounds", "0.5,0.1"],
+                                   ["--lam-bounds", "0.1"]])
 def test_bad_options_exit_2_with_one_line(tmp_path, extra):
     r = _cli(["--out", str(tmp_path / "o")] + extra)
     assert r.returncode == 2, r.stderr
@@ -247,10 +248,11 @@ def test_resumed_run_equals_an_uninterrupted_one(tmp_path):
 @pytest.mark.slow
 def test_cli_quick_run_writes_gains_that_load_and_reproduce(tmp_path):
     out = tmp_path / "o"
-    r = _cli(["--out", str(out)], timeout=900)
+    r = _cli(["--out", str(out), "--lam-bounds", "0.05,2"], timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     doc = json.loads((out / "tuned_gains.json").read_text())
     assert {"gains", "constraint", "validation", "training", "config"} <= set(doc)
+    assert doc["controller"]["lam_bounds"] == [0.05, 2.0]  # what the sweep's --gains applies
     c = doc["constraint"]
     for i, k in enumerate(("k21", "k22")):  # eq. (32) in the written file
         assert doc["gains"][k] == pytest.approx(c["alpha_over_beta"] + c["rho"][i], rel=1e-12)

@@ -72,6 +72,10 @@ def parser():
       help=f"rollouts for the delta estimate (default {d.delta_scenarios})")
     a("--lam-hat0", default=None, metavar="LO,HI",
       help=f"per-scenario lam_hat(0) range (default {','.join(f'{x:g}' for x in d.lam_hat0_range)})")
+    a("--lam-bounds", default=None, metavar="LO,HI",
+      help=f"projection of lam_hat in the tuned controller (default "
+           f"{','.join(f'{x:g}' for x in d.lam_bounds)}; kept in tuned_gains.json, which the "
+           f"sweep CLI's --gains applies)")
     a("--v0", dest="v0_max", type=float, default=None,
       help=f"per-scenario v(0) in [-V0, V0] (default {d.v0_max:g})")
     a("--cpu-devices", type=int, default=None,
@@ -116,6 +120,8 @@ def explicit(a) -> dict:
         kw["delta"] = _numbers(a.delta, "--delta", 2)
     if a.lam_hat0 is not None:
         kw["lam_hat0_range"] = tuple(_numbers(a.lam_hat0, "--lam-hat0", 2))
+    if a.lam_bounds is not None:
+        kw["lam_bounds"] = tuple(_numbers(a.lam_bounds, "--lam-bounds", 2))
     goals = {f: getattr(a, "g_" + f) for _, f in _GOAL_FLAGS if getattr(a, "g_" + f) is not None}
     if goals:
         kw["goals"] = goals

@@ -138,6 +138,11 @@ class TuneConfig:
                 and math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
             raise ValueError(f"lam_hat0_range = {self.lam_hat0_range!r} is invalid: must be "
                              f"(lo, hi) with 0 < lo <= hi")
+        lo, hi = (tuple(self.lam_bounds) + (None, None))[:2]
+        if not (len(tuple(self.lam_bounds)) == 2 and all(isinstance(x, (int, float)) for x in (lo, hi))
+                and math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+            raise ValueError(f"lam_bounds = {self.lam_bounds!r} is invalid: must be (lo, hi) "
+                             f"with 0 < lo < hi")
         if isinstance(self.v0_max, bool) or not isinstance(self.v0_max, (int, float)) or \
                 not (math.isfinite(self.v0_max) and self.v0_max >= 0):
             raise ValueError(f"v0_max = {self.v0_max!r} is invalid: must be a finite number >= 0")

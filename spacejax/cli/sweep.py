@@ -15,7 +15,7 @@ import warnings
 import numpy as np
 
 from .. import xla
-from ..io import gains_dict, load_gains, write_json, write_npz
+from ..io import gains_dict, load_gains, read_gains_document, write_json, write_npz
 from ..metrics import STATUS_NAMES, SUMMARY_KEYS, Metrics
 from ..rollout import n_steps_for
 from ..scenarios import ScenarioDistribution
@@ -61,6 +61,10 @@ def _parser():
     p.add_argument("--gains", help="JSON file with SMFTCGains fields (top level or under "
                                    "\"gains\"), e.g. written by a tuner, or 'default' for "
                                    "the tuner's shipped result")
+    p.add_argument("--lam-bounds", default=None, metavar="LO,HI",
+                   help="projection of lam_hat in --controller smftc (default: the --gains "
+                        "file's, as tuned, else 0.1,2); e.g. 0.02,2 for residual gains "
+                        "below 0.1 (docs/tuning.md); the --grid envelope keeps 0.1,2")
     p.add_argument("--worst", type=int, default=5, help="worst cases to re-simulate (default 5)")
     p.add_argument("--worst-key", default="rms_error_post",
                    help="metric ranking the worst cases (default rms_error_post)")
@@ -158,6 +162,29 @@ def _print_summary(res: SweepResult, worst, key, out=None):
                   f"{r['ramp_2']:.1f})  m2 {r['m2']:.2f}  J2 {r['J2']:.2f}", file=out)
 
 
+def _lam_bounds(a):
+    """--lam-bounds, else the --gains file's controller.lam_bounds (smftc only), else None
+    (the library default)."""
+    if a.lam_bounds is not None:
+        if a.controller != "smftc":
+            raise ValueError(f"--lam-bounds applies only to --controller smftc, not "
+                             f"{a.controller}")
+        try:
+            lo, hi = (float(x) for x in a.lam_bounds.split(","))
+        except ValueError:
+            raise ValueError(f"--lam-bounds {a.lam_bounds!r} is invalid: must be LO,HI") from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+            raise ValueError(f"--lam-bounds {a.lam_bounds!r} is invalid: must have 0 < LO < HI")
+        return (lo, hi)
+    if a.gains is not None and a.controller == "smftc":
+        doc = read_gains_document(a.gains)
+        c = doc.get("controller") if isinstance(doc, dict) else None
+        lb = c.get("lam_bounds") if isinstance(c, dict) else None
+        if lb is not None:
+            return tuple(float(x) for x in lb)
+    return None
+
+
 def _check_args(a):
     """Validate the options; (distribution, gains or None, controller) or ValueError."""
     for name, v, lo in (("--n", a.n, 1), ("--chunk-size", a.chunk_size, 1), ("--worst", a.worst, 0),
@@ -187,7 +214,8 @@ def _check_args(a):
     gains = load_gains(a.gains) if a.gains is not None else None
     if gains is not None and a.controller == "ctc":
         raise ValueError("--gains applies only to --controller smftc or smftc-literal")
-    controller = make_controller(a.controller, gains)
+    lam_bounds = _lam_bounds(a)
+    controller = make_controller(a.controller, gains, lam_bounds=lam_bounds)
     if a.resume and not os.path.isfile(os.path.join(a.out, CHUNKS, MANIFEST)):
         raise ValueError(f"--resume: {a.out} holds no interrupted sweep "
                          f"({CHUNKS}/{MANIFEST} is missing)")
@@ -269,6 +297,8 @@ def _config(a, dist, controller, notes) -> dict:
             "cpu_vectors": notes["wide_vectors"], "compile_cache": a.compile_cache,
             "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "gains": gains_dict(controller.gains) if hasattr(controller, "gains") else None,
+            "lam_bounds": (None if getattr(controller, "lam_bounds", None) is None
+                           else [float(x) for x in np.ravel(controller.lam_bounds)]),
             "distribution": dist.to_dict()}
 
 
@@ -276,7 +306,7 @@ def _manifest(config: dict) -> dict:
     """What the chunks are the results of: the options that change any result bit (not the
     device count, which does not)."""
     keep = ("n", "seed", "controller", "t_final", "dt", "dtype", "chunk_size", "cpu_codegen",
-            "cpu_vectors", "gains", "distribution")
+            "cpu_vectors", "gains", "lam_bounds", "distribution")
     return {k: config[k] for k in keep}
 
 
