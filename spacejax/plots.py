@@ -219,30 +219,48 @@ def _per_joint(trajs, fault, ax, field, ylabel, panel_title, *, scale="linear",
                linthresh=1e-3, styles=None, title=None, xlim=None, ylim=None, focus=True,
                figsize=(11, 4.2), transform=None):
     """Shared body of the one-row, one-panel-per-joint plots (S, torque)."""
-    d = _as_dict(trajs)
-    fig, axes, own = _axes_grid(ax, 1, 2, figsize)
-    st = _styles(d, styles)
-    onsets = fault_onsets(fault, d)
-    series = {lab: _series(tr) for lab, tr in d.items()}
-    any_div = any(s.diverged for s in series.values())
+    p = _runs_figure(trajs, fault, ax, styles, 1, figsize)
+
+    def value(s, j):
+        y = getattr(s, field)[:, j] if transform is None else transform(s)[:, j]
+        return np.abs(y) if scale == "log" else y
+
     for j in range(2):
-        a = axes[0, j]
-        ok_vals = []
-        for lab, s in series.items():
-            y = getattr(s, field)[:, j] if transform is None else transform(s)[:, j]
-            if scale == "log":
-                y = np.abs(y)
-            a.plot(s.t, y, label=_label(lab, s), **st[lab])
-            _mark_divergence(a, s, y, st[lab])
-            if not s.diverged:
-                ok_vals.append(y)
-        _mark_faults(a, onsets, label=(j == 0))
+        a = p.axes[0, j]
+        ok_vals = _plot_runs(a, p, lambda s: value(s, j))
+        _mark_faults(a, p.onsets, label=(j == 0))
         _set_scale(a, scale, linthresh)
-        _set_ylim(a, ylim, focus, any_div, ok_vals, scale)
+        _set_ylim(a, ylim, focus, p.any_div, ok_vals, scale)
         a.set_title(panel_title(j))
         a.set_ylabel(ylabel(j))
-    _xlabel_bottom(axes)
-    return _finish(fig, axes, title, xlim, legend_ax=axes[0, 0], own=own)
+    _xlabel_bottom(p.axes)
+    return _finish(p.fig, p.axes, title, xlim, legend_ax=p.axes[0, 0], own=p.own)
+
+
+def _runs_figure(trajs, fault, ax, styles, nrows, figsize):
+    """What the per-joint plots of several runs share: the figure (``nrows`` x 2 Axes),
+    line styles, fault onsets, each run's series and whether any diverged."""
+    d = _as_dict(trajs)
+    fig, axes, own = _axes_grid(ax, nrows, 2, figsize)
+    series = {lab: _series(tr) for lab, tr in d.items()}
+    return SimpleNamespace(fig=fig, axes=axes, own=own, st=_styles(d, styles),
+                           onsets=fault_onsets(fault, d), series=series,
+                           any_div=any(s.diverged for s in series.values()),
+                           first=next(iter(series.values())))
+
+
+def _plot_runs(a, p, value, label=None):
+    """One line per run of ``p`` (:func:`_runs_figure`) on ``a``: ``value(series)``
+    against time, its divergence marked; returns the values of the runs that did not
+    diverge (for :func:`_set_ylim`)."""
+    ok_vals = []
+    for lab, s in p.series.items():
+        y = value(s)
+        a.plot(s.t, y, label=_label(lab, s) if label is None else label(lab, s), **p.st[lab])
+        _mark_divergence(a, s, y, p.st[lab])
+        if not s.diverged:
+            ok_vals.append(y)
+    return ok_vals
 
 
 # --------------------------------------------------------------------------- trajectory plots
@@ -267,45 +285,29 @@ def plot_tracking(trajs, fault=None, ax=None, *, errors=True, error_scale="linea
     Returns:
       the Figure.
     """
-    d = _as_dict(trajs)
-    nrows = 2 if errors else 1
-    fig, axes, own = _axes_grid(ax, nrows, 2, (11, 7.0 if errors else 4.2))
-    st = _styles(d, styles)
-    onsets = fault_onsets(fault, d)
-    series = {lab: _series(tr) for lab, tr in d.items()}
-    any_div = any(s.diverged for s in series.values())
-    first = next(iter(series.values()))
+    p = _runs_figure(trajs, fault, ax, styles, 2 if errors else 1,
+                     (11, 7.0 if errors else 4.2))
+    axes, first = p.axes, p.first
     for j in range(2):
         a = axes[0, j]
         a.plot(first.t, first.ref[:, j], label="reference $q_{rd}$", **_REF_STYLE)
-        ok_vals = [first.ref[:, j]]
-        for lab, s in series.items():
-            y = s.q[:, 1 + j]
-            a.plot(s.t, y, label=_label(lab, s), **st[lab])
-            _mark_divergence(a, s, y, st[lab])
-            if not s.diverged:
-                ok_vals.append(y)
-        _mark_faults(a, onsets, label=(j == 0))
-        _set_ylim(a, angle_ylim, focus, any_div, ok_vals)
+        ok_vals = [first.ref[:, j]] + _plot_runs(a, p, lambda s: s.q[:, 1 + j])
+        _mark_faults(a, p.onsets, label=(j == 0))
+        _set_ylim(a, angle_ylim, focus, p.any_div, ok_vals)
         a.set_title(f"{JOINT_NAMES[j]}: angle {_SYM[j]}")
         a.set_ylabel(f"{_SYM[j]} [rad]")
         if errors:
             b = axes[1, j]
-            ok_vals = []
-            for lab, s in series.items():
-                y = np.abs(s.e[:, j]) if error_scale == "log" else s.e[:, j]
-                b.plot(s.t, y, label=_label(lab, s), **st[lab])
-                _mark_divergence(b, s, y, st[lab])
-                if not s.diverged:
-                    ok_vals.append(y)
-            _mark_faults(b, onsets, text=False, label=False)
+            ok_vals = _plot_runs(b, p, lambda s: np.abs(s.e[:, j]) if error_scale == "log"
+                                 else s.e[:, j])
+            _mark_faults(b, p.onsets, text=False, label=False)
             _set_scale(b, error_scale, linthresh)
-            _set_ylim(b, error_ylim, focus, any_div, ok_vals, error_scale)
+            _set_ylim(b, error_ylim, focus, p.any_div, ok_vals, error_scale)
             b.set_title(f"{JOINT_NAMES[j]}: tracking error")
             b.set_ylabel(f"|e{j + 1}| = |{_SYM[j]} \u2212 {_SYM[j]}d| [rad]" if error_scale == "log"
                          else f"e{j + 1} = {_SYM[j]} \u2212 {_SYM[j]}d [rad]")
     _xlabel_bottom(axes)
-    return _finish(fig, axes, title, xlim, legend_ax=axes[0, 0], own=own)
+    return _finish(p.fig, axes, title, xlim, legend_ax=axes[0, 0], own=p.own)
 
 
 def plot_sliding(trajs, fault=None, ax=None, *, scale="linear", linthresh=1e-2, styles=None,
@@ -345,40 +347,31 @@ def plot_fault_estimate(trajs, fault=None, ax=None, *, bounds=None, styles=None,
     a projection, drawn as dotted lines. ``ylim``: y limits. ``ax``: 2 Axes. ``focus``: see
     :func:`plot_tracking`.
     """
-    d = _as_dict(trajs)
-    fig, axes, own = _axes_grid(ax, 1, 2, (11, 4.2))
-    st = _styles(d, styles)
-    onsets = fault_onsets(fault, d)
-    series = {lab: _series(tr) for lab, tr in d.items()}
-    any_div = any(s.diverged for s in series.values())
-    first = next(iter(series.values()))
+    p = _runs_figure(trajs, fault, ax, styles, 1, (11, 4.2))
+    axes, first = p.axes, p.first
     for j in range(2):
         a = axes[0, j]
         a.plot(first.t, first.lam[:, j], color="k", lw=2.0, drawstyle="steps-post",
                label=f"true {_LAM}", zorder=3)
         ok_vals = [first.lam[:, j]]
-        for lab, s in series.items():  # other scenarios' true gains, if they differ
+        for lab, s in p.series.items():  # other scenarios' true gains, if they differ
             if s.lam.shape != first.lam.shape or not np.array_equal(s.lam[:, j], first.lam[:, j]):
-                a.plot(s.t, s.lam[:, j], color=st[lab].get("color"), lw=1.0, ls=":",
+                a.plot(s.t, s.lam[:, j], color=p.st[lab].get("color"), lw=1.0, ls=":",
                        drawstyle="steps-post", label=f"true {_LAM} ({lab})")
                 ok_vals.append(s.lam[:, j])
-        for lab, s in series.items():
-            y = s.lam_hat[:, j]
-            a.plot(s.t, y, label=f"{_LAM_HAT} " + _label(lab, s), **st[lab])
-            _mark_divergence(a, s, y, st[lab])
-            if not s.diverged:
-                ok_vals.append(y)
+        ok_vals += _plot_runs(a, p, lambda s: s.lam_hat[:, j],
+                              label=lambda lab, s: f"{_LAM_HAT} " + _label(lab, s))
         if bounds is not None:
             for i, b in enumerate(np.ravel(np.asarray(bounds, float))):
                 a.axhline(b, color="0.5", ls=":", lw=1.0,
                           label="projection bounds" if (i == 0 and j == 0) else None)
         a.axhline(0.0, color="0.75", lw=0.8, zorder=0.5)
-        _mark_faults(a, onsets, label=(j == 0))
-        _set_ylim(a, ylim, focus, any_div, ok_vals)
+        _mark_faults(a, p.onsets, label=(j == 0))
+        _set_ylim(a, ylim, focus, p.any_div, ok_vals)
         a.set_title(f"{JOINT_NAMES[j]}: actuator gain {_LAM}{j + 1} and estimate")
         a.set_ylabel(f"{_LAM}{j + 1}, {_LAM_HAT}{j + 1} [-]")
     _xlabel_bottom(axes)
-    return _finish(fig, axes, title, xlim, legend_ax=axes[0, 0], own=own)
+    return _finish(p.fig, axes, title, xlim, legend_ax=axes[0, 0], own=p.own)
 
 
 def plot_trajectory(traj, *, fault=None, label=None, title=None, xlim=None, ax=None):
