@@ -282,16 +282,43 @@ class GradientAL:
     CONSTRAINTS = ("tau", "chattering", "lam", "success")
 
     def __init__(self, theta0, *, lr=0.05, mu=10.0, clip=1.0, seed=0):
-        import optax
-
         self.theta = np.asarray(theta0, float).copy()
-        self.tx = optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
+        self.lr, self.clip = float(lr), float(clip)
+        self.tx = self._transform()
         self.opt_state = self.tx.init(self.theta)
         self.mu = float(mu)
         self.lam = {c: 0.0 for c in self.CONSTRAINTS}
         self.it = 0
         self.skipped = 0
         self.iterates = []
+
+    def _transform(self):
+        import optax
+
+        return optax.chain(optax.clip_by_global_norm(self.clip), optax.adam(self.lr))
+
+    # A checkpoint holds plain state only: the optax transform is a chain of closures
+    # (it cannot be pickled), so it is rebuilt from (lr, clip) on load, and the optimiser
+    # state is kept as its numpy leaves and put back into the structure of a fresh init.
+    def __getstate__(self):
+        import jax
+
+        st = {k: v for k, v in self.__dict__.items() if k not in ("tx", "opt_state")}
+        st["opt_leaves"] = [np.asarray(x) for x in jax.tree_util.tree_leaves(self.opt_state)]
+        return st
+
+    def __setstate__(self, state):
+        import jax
+
+        state = dict(state)
+        leaves = state.pop("opt_leaves")
+        self.__dict__.update(state)
+        self.tx = self._transform()
+        tree = jax.tree_util.tree_structure(self.tx.init(self.theta))
+        if tree.num_leaves != len(leaves):
+            raise ValueError(f"optimiser state has {len(leaves)} arrays: this optax "
+                             f"version's Adam state has {tree.num_leaves}")
+        self.opt_state = jax.tree_util.tree_unflatten(tree, [jax.numpy.asarray(x) for x in leaves])
 
     def center(self):
         return self.theta
