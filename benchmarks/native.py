@@ -21,7 +21,8 @@ written from the model, not from spacejax's JAX code, and it needs no JAX.
 
 Each shared library is built on first use with the system C compiler (``$CC`` if set, else
 ``cc``, ``gcc`` or ``clang`` from the PATH) into ``benchmarks/native/build/`` (keyed by a
-hash of the source, the compiler and the flags, so an edited source is rebuilt), and loaded
+hash of the source, the shared header ``closed_loop_common.h``, the compiler and the
+flags, so an edited source or header is rebuilt), and loaded
 with :mod:`ctypes`. Nothing here raises at import: :func:`available` says whether the
 library can be built and loaded, :func:`unavailable_reason` why not.
 
@@ -52,6 +53,7 @@ from . import baselines as bl
 HERE = Path(__file__).resolve().parent / "native"
 SOURCE = HERE / "closed_loop.c"
 SOURCE_BATCH = HERE / "closed_loop_batch.c"
+HEADERS = (HERE / "closed_loop_common.h",)  # included by both kernels
 BUILD_DIR = HERE / "build"
 KERNELS = ("scalar", "batch")
 
@@ -108,7 +110,7 @@ def _build(tag: str, kernel: str = "scalar") -> Path:
     if not source.is_file():
         raise RuntimeError(f"source {source} is missing")
     defs = ["-DCL_FLOAT"] if tag == "f32" else []
-    src = source.read_bytes()
+    src = source.read_bytes() + b"".join(h.read_bytes() for h in HEADERS)  # the build key
     errors = []
     for arch in archs:  # retry with fewer flags if the compiler rejects them
         flags = base + arch + defs

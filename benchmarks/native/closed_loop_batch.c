@@ -63,41 +63,36 @@
  */
 
 #include <float.h>
-#include <math.h>
-#include <stddef.h>
 #include <stdint.h>
 #include <string.h>
 
-#if defined(_WIN32) && !defined(CL_NO_THREADS)
-#define CL_NO_THREADS 1
+#if defined(__GNUC__)
+#define CLB_INLINE static inline __attribute__((always_inline))
+#define CLB_NOINLINE static __attribute__((noinline))
+#define CLB_ALIGN __attribute__((aligned(64)))
+#else
+#define CLB_INLINE static inline
+#define CLB_NOINLINE static
+#define CLB_ALIGN
 #endif
-#ifndef CL_NO_THREADS
-#include <pthread.h>
-#endif
+#define CL_FN CLB_INLINE /* the shared model functions, inlined into the lane loop */
+
+#include "closed_loop_common.h" /* REAL, layouts, model, gains, metrics, threads */
 
 #ifdef CL_FLOAT
-typedef float REAL;
 typedef uint32_t UBITS;
 #define REAL_BIG FLT_MAX
-#define SQRT sqrtf
-#define FABS fabsf
-#define CL_NAME(x) x##_f32
 #ifndef CLB_W
 #define CLB_W 16
 #endif
 #else
-typedef double REAL;
 typedef uint64_t UBITS;
 #define REAL_BIG DBL_MAX
-#define SQRT sqrt
-#define FABS fabs
-#define CL_NAME(x) x##_f64
 #ifndef CLB_W
 #define CLB_W 8
 #endif
 #endif
 
-#define R(x) ((REAL)(x))
 #define W CLB_W
 
 /* small per-lane loops (joints, coordinates) must be unrolled before the lane loop is
@@ -110,28 +105,6 @@ typedef uint64_t UBITS;
 #define UNROLL
 #endif
 
-#if defined(__GNUC__)
-#define CL_EXPORT __attribute__((visibility("default")))
-#define CLB_INLINE static inline __attribute__((always_inline))
-#define CLB_NOINLINE static __attribute__((noinline))
-#define CLB_ALIGN __attribute__((aligned(64)))
-#else
-#define CL_EXPORT
-#define CLB_INLINE static inline
-#define CLB_NOINLINE static
-#define CLB_ALIGN
-#endif
-
-enum { CL_NS = 31, CL_NC = 19, CL_NM = 27, CL_NO = 5 };
-enum { S_ROBOT = 0, S_TFAULT = 11, S_LAM = 13, S_RAMP = 15, S_AMP = 17, S_OMEGA = 19,
-       S_PHASE = 21, S_OFFSET = 23, S_Q0 = 25, S_QD0 = 28 };
-enum { C_KIND = 0, C_K11, C_K12, C_K21, C_K22, C_ALPHA, C_GAMMA, C_EPS, C_V0, C_V0b,
-       C_LH0, C_LH0b, C_HASB, C_LO, C_HI, C_SIGN, C_SIGNW, C_KP, C_KV };
-enum { O_WINDOW = 0, O_LAMBAND, O_EMAX, O_QDMAX, O_TAUMAX };
-enum { M_RMS = 0, M_RMS_POST = 2, M_RMS_LAST = 4, M_MAXE = 6, M_MAXE_POST = 8, M_ITAE = 10,
-       M_ITAE_POST = 12, M_MAXTAU = 14, M_EFFORT = 16, M_CHAT = 18, M_LAMERR = 20,
-       M_SETTLE = 22, M_MAXMOM = 24, M_STATUS = 25, M_TFAIL = 26 };
-enum { ST_OK = 0, ST_NONFINITE = 1, ST_BOUND = 2 };
 enum { K_SMFTC = 0, K_CTC = 1 };
 enum { SG_HARD = 0, SG_TANH = 1, SG_SAT = 2 };
 
@@ -142,8 +115,8 @@ enum { SG_HARD = 0, SG_TANH = 1, SG_SAT = 2 };
 CLB_INLINE UBITS to_bits(REAL x) { UBITS u; memcpy(&u, &x, sizeof u); return u; }
 CLB_INLINE REAL from_bits(UBITS u) { REAL x; memcpy(&x, &u, sizeof x); return x; }
 
-/* NumPy's np.maximum: NaN if either argument is NaN. */
-CLB_INLINE REAL nmax(REAL a, REAL b) {
+/* NumPy's np.maximum: NaN if either argument is NaN (the header's nmax, as selects). */
+CLB_INLINE REAL nmax_v(REAL a, REAL b) {
     REAL m = a > b ? a : b;
     m = b != b ? b : m;
     return a != a ? a : m;
@@ -281,29 +254,6 @@ CLB_INLINE REAL tanh_poly(REAL x) {
  * model (closed_loop.c's, with reciprocals)
  * ---------------------------------------------------------------------------------- */
 
-/* G_jk = sum_i m_i c_ij c_ik + J_j delta_jk (eq. 3 with zero linear momentum);
- * G = (G00, G11, G22, G01, G02, G12). p: m0 m1 m2 J0 J1 J2 l0 l1 l2 a1 a2. */
-static void link_gram(const REAL *p, REAL G[6]) {
-    const REAL m0 = p[0], m1 = p[1], m2 = p[2], J0 = p[3], J1 = p[4], J2 = p[5];
-    const REAL l0 = p[6], l1 = p[7], a1 = p[9], a2 = p[10];
-    const REAL M = m0 + m1 + m2;
-    const REAL n0 = -(m1 + m2) * l0 / M;
-    const REAL n1 = -(m1 * a1 + m2 * l1) / M;
-    const REAL n2 = -m2 * a2 / M;
-    const REAL c[3][3] = {{n0, n1, n2}, {n0 + l0, n1 + a1, n2}, {n0 + l0, n1 + l1, n2 + a2}};
-    const REAL m[3] = {m0, m1, m2};
-#define CL_G(j, k) (m[0] * c[0][j] * c[0][k] + m[1] * c[1][j] * c[1][k] + m[2] * c[2][j] * c[2][k])
-    G[0] = CL_G(0, 0) + J0;
-    G[1] = CL_G(1, 1) + J1;
-    G[2] = CL_G(2, 2) + J2;
-    G[3] = CL_G(0, 1);
-    G[4] = CL_G(0, 2);
-    G[5] = CL_G(1, 2);
-#undef CL_G
-}
-
-typedef struct { REAL c1, s1, c2, s2, c12, s12; } Trig;
-
 /* sin / cos of theta1, theta2 and (angle addition) theta1 + theta2 */
 CLB_INLINE Trig trig(REAL q1, REAL q2) {
     Trig t;
@@ -314,18 +264,6 @@ CLB_INLINE Trig trig(REAL q1, REAL q2) {
     return t;
 }
 
-/* Upper triangle of D = L^T M L: (D00, D01, D02, D11, D12, D22). */
-CLB_INLINE void mass(const REAL G[6], REAL c1, REAL c2, REAL c12, REAL D[6]) {
-    const REAL g00 = G[0], g11 = G[1], g22 = G[2];
-    const REAL m01 = G[3] * c1, m02 = G[4] * c12, m12 = G[5] * c2;
-    D[5] = g22;
-    D[4] = m12 + g22;
-    D[3] = g11 + 2 * m12 + g22;
-    D[2] = m02 + m12 + g22;
-    D[1] = m01 + m02 + g11 + 2 * m12 + g22;
-    D[0] = g00 + g11 + g22 + 2 * (m01 + m02 + m12);
-}
-
 /* dD/dtheta1, dD/dtheta2 (same order as mass; the zero entries are left out). */
 CLB_INLINE void mass_partials(const REAL G[6], REAL s1, REAL s2, REAL s12, REAL d1[6],
                               REAL d2[6]) {
@@ -333,25 +271,6 @@ CLB_INLINE void mass_partials(const REAL G[6], REAL s1, REAL s2, REAL s12, REAL 
     d1[0] = 2 * (a01 + a02); d1[1] = a01 + a02; d1[2] = a02; d1[3] = 0; d1[4] = 0; d1[5] = 0;
     d2[0] = 2 * (a02 + b12); d2[1] = a02 + 2 * b12; d2[2] = a02 + b12; d2[3] = 2 * b12;
     d2[4] = b12; d2[5] = 0;
-}
-
-/* H(q, qd) qd = Ddot qd - 1/2 [qd^T dD/dq_i qd]_i, in absolute rates phid = L qd. */
-CLB_INLINE void coriolis(const REAL G[6], REAL s1, REAL s2, REAL s12, const REAL qd[3],
-                         REAL h[3]) {
-    const REAL g01 = G[3], g02 = G[4], g12 = G[5];
-    const REAL w1 = qd[1], w2 = qd[2];
-    const REAL p0 = qd[0], p1 = qd[0] + w1, p2 = qd[0] + w1 + w2;
-    const REAL md01 = -g01 * s1 * w1;
-    const REAL md02 = -g02 * s12 * (w1 + w2);
-    const REAL md12 = -g12 * s2 * w2;
-    const REAL y0 = md01 * p1 + md02 * p2;
-    const REAL y1 = md01 * p0 + md12 * p2;
-    const REAL y2 = md02 * p0 + md12 * p1;
-    const REAL quad1 = -2 * (g01 * s1 * p0 * p1 + g02 * s12 * p0 * p2);
-    const REAL quad2 = -2 * (g12 * s2 * p1 * p2 + g02 * s12 * p0 * p2);
-    h[0] = y0 + y1 + y2;
-    h[1] = y1 + y2 - R(0.5) * quad1;
-    h[2] = y2 - R(0.5) * quad2;
 }
 
 /* Dbar (eq. 12): (B11, B12, B22); i00 = 1 / D00. */
@@ -404,7 +323,9 @@ CLB_INLINE REAL fault_gain(REAL t, REAL tf, REAL lam, REAL ramp, REAL iramp) {
  * ---------------------------------------------------------------------------------- */
 
 typedef struct {
-    REAL Gm[6], k1[2], k2[2], gain, eps, v0[2], lh0[2], lo, hi, iwidth, kp, kv;
+    REAL Gm[6];
+    Gains k;
+    REAL lo, hi, iwidth;
     REAL dt, half, sixth, T, t_last, e_max, qd_max, tau_max, lam_band;
 } Uni; /* quantities shared by all lanes */
 
@@ -429,15 +350,9 @@ CLB_INLINE void smftc_lane(const Uni *u, const Trig *tr, const REAL q[3], const 
     dbar_partial(D, i00, i00sq, dD1, B1);
     dbar_partial(D, i00, i00sq, dD2, B2);
     const REAL w1 = qd[1], w2 = qd[2];
-    /* Christoffel vector of Dbar: Bdot w - 1/2 [w^T dB/dth_i w] */
-    const REAL bd11 = B1[0] * w1 + B2[0] * w2;
-    const REAL bd12 = B1[1] * w1 + B2[1] * w2;
-    const REAL bd22 = B1[2] * w1 + B2[2] * w2;
-    const REAL quadB1 = B1[0] * w1 * w1 + 2 * B1[1] * w1 * w2 + B1[2] * w2 * w2;
-    const REAL quadB2 = B2[0] * w1 * w1 + 2 * B2[1] * w1 * w2 + B2[2] * w2 * w2;
-    const REAL hq1 = bd11 * w1 + bd12 * w2 - R(0.5) * quadB1;
-    const REAL hq2 = bd12 * w1 + bd22 * w2 - R(0.5) * quadB2;
-    const REAL eps = u->eps;
+    REAL hq[2];
+    dbar_christoffel(B1, B2, w1, w2, hq);
+    const REAL eps = u->k.eps;
     REAL ed[2], S[2], sg[2], a[2];
     ed[0] = w1 - rf->rqd[0];
     ed[1] = w2 - rf->rqd[1];
@@ -448,18 +363,18 @@ CLB_INLINE void smftc_lane(const Uni *u, const Trig *tr, const REAL q[3], const 
     /* eq. (18): tau = Lam_hat^-1 Dbar (-k1 sqrt|S| sgn S + v + Dbar^-1 Hbar qd_r + qdd_d - eps ed) */
     UNROLL
     for (int i = 0; i < 2; i++)
-        a[i] = -u->k1[i] * SQRT(FABS(S[i])) * sg[i] + v[i] + rf->rqdd[i] - eps * ed[i];
-    tau[0] = (b[0] * a[0] + b[1] * a[1] + hq1) / lh[0];
-    tau[1] = (b[1] * a[0] + b[2] * a[1] + hq2) / lh[1];
+        a[i] = -u->k.k1[i] * SQRT(FABS(S[i])) * sg[i] + v[i] + rf->rqdd[i] - eps * ed[i];
+    tau[0] = (b[0] * a[0] + b[1] * a[1] + hq[0]) / lh[0];
+    tau[1] = (b[1] * a[0] + b[2] * a[1] + hq[1]) / lh[1];
     UNROLL
     for (int i = 0; i < 2; i++)
-        vn[i] = v[i] - R(0.5) * u->dt * u->k2[i] * sg[i]; /* eq. (19) */
+        vn[i] = v[i] - R(0.5) * u->dt * u->k.k2[i] * sg[i]; /* eq. (19) */
     const REAL idet = R(1.0) / (b[0] * b[2] - b[1] * b[1]);
     const REAL r0 = (b[2] * sg[0] - b[1] * sg[1]) * idet; /* Dbar^-T sgn S */
     const REAL r1 = (b[0] * sg[1] - b[1] * sg[0]) * idet;
     /* eq. (20), diagonal, projected onto [lo, hi] (+-inf without bounds) */
-    ln[0] = clip(lh[0] + u->dt * u->gain * r0 * tau[0], u->lo, u->hi);
-    ln[1] = clip(lh[1] + u->dt * u->gain * r1 * tau[1], u->lo, u->hi);
+    ln[0] = clip(lh[0] + u->dt * u->k.gain * r0 * tau[0], u->lo, u->hi);
+    ln[1] = clip(lh[1] + u->dt * u->k.gain * r1 * tau[1], u->lo, u->hi);
 }
 
 /* Eq. (37): tau = Dbar (qdd_d - kv ed - kp e) + Cbar. */
@@ -474,7 +389,7 @@ CLB_INLINE void ctc_lane(const Uni *u, const Trig *tr, const REAL q[3], const RE
     const REAL cb2 = h[2] - D[2] * h[0] * i00;
     UNROLL
     for (int i = 0; i < 2; i++)
-        a[i] = rf->rqdd[i] - u->kv * (qd[i + 1] - rf->rqd[i]) - u->kp * (q[i + 1] - rf->rq[i]);
+        a[i] = rf->rqdd[i] - u->k.kv * (qd[i + 1] - rf->rqd[i]) - u->k.kp * (q[i + 1] - rf->rq[i]);
     tau[0] = b[0] * a[0] + b[1] * a[1] + cb1;
     tau[1] = b[1] * a[0] + b[2] * a[1] + cb2;
 }
@@ -523,14 +438,14 @@ CLB_INLINE void metrics_lane(Group *g, int l, const Uni *u, REAL t, int not_firs
         g->sse_post[i][l] = alive ? g->sse_post[i][l] + (post ? dt : R(0.0)) * e2
                                   : g->sse_post[i][l];
         g->sse_last[i][l] = al ? g->sse_last[i][l] + dt * e2 : g->sse_last[i][l];
-        g->max_e[i][l] = alive ? nmax(g->max_e[i][l], ae) : g->max_e[i][l];
-        g->max_e_post[i][l] = alive ? nmax(g->max_e_post[i][l], post ? ae : R(0.0))
+        g->max_e[i][l] = alive ? nmax_v(g->max_e[i][l], ae) : g->max_e[i][l];
+        g->max_e_post[i][l] = alive ? nmax_v(g->max_e_post[i][l], post ? ae : R(0.0))
                                     : g->max_e_post[i][l];
         g->itae[i][l] = alive ? g->itae[i][l] + dt * t * ae : g->itae[i][l];
         g->itae_post[i][l] = alive ? g->itae_post[i][l]
                                      + (post ? dt * (t - t_post) : R(0.0)) * ae
                                    : g->itae_post[i][l];
-        g->max_tau[i][l] = alive ? nmax(g->max_tau[i][l], at) : g->max_tau[i][l];
+        g->max_tau[i][l] = alive ? nmax_v(g->max_tau[i][l], at) : g->max_tau[i][l];
         g->effort[i][l] = alive ? g->effort[i][l] + dt * (tau[i] * tau[i]) : g->effort[i][l];
         g->tv[i][l] = alive && not_first ? g->tv[i][l] + FABS(tau[i] - g->tau_prev[i][l])
                                          : g->tv[i][l];
@@ -540,7 +455,20 @@ CLB_INLINE void metrics_lane(Group *g, int l, const Uni *u, REAL t, int not_firs
         const int out = alive && lerr > u->lam_band && t >= g->tf[i][l] && g->faulty[i][l] != 0;
         g->last_out[i][l] = out ? t : g->last_out[i][l];
     }
-    g->max_mom[l] = alive ? nmax(g->max_mom[l], FABS(mom)) : g->max_mom[l];
+    g->max_mom[l] = alive ? nmax_v(g->max_mom[l], FABS(mom)) : g->max_mom[l];
+}
+
+/* One RK4 stage after the first: the state (q + h kq, qd + h kw) from the previous stage's
+ * (kq, kw), its rate kq_out = qd + h kw and its acceleration kw_out under the torques
+ * (u0, u1); Ds: scratch for the mass matrix. */
+CLB_INLINE void rk4_stage(const REAL G[6], const REAL q[3], const REAL qd[3], const REAL kq[3],
+                          const REAL kw[3], REAL h, REAL u0, REAL u1, REAL kq_out[3],
+                          REAL kw_out[3], REAL Ds[6]) {
+    REAL x[3];
+    UNROLL
+    for (int i = 0; i < 3; i++) { x[i] = q[i] + h * kq[i]; kq_out[i] = qd[i] + h * kw[i]; }
+    const Trig ts = trig(x[1], x[2]);
+    plant_acc(G, &ts, kq_out, u0, u1, kw_out, Ds);
 }
 
 /* One closed-loop step of lane l at t = k dt; returns 1 if the lane is still alive. */
@@ -577,26 +505,11 @@ CLB_INLINE REAL lane_step(Group *restrict g, int l, const Uni *restrict u, REAL 
     }
 
     /* classical RK4, tau held, Lambda at the stage times */
-    REAL k1w[3], k2w[3], k3w[3], k4w[3], k2q[3], k3q[3], k4q[3], x[3], w[3], D0[6], Ds[6];
+    REAL k1w[3], k2w[3], k3w[3], k4w[3], k2q[3], k3q[3], k4q[3], D0[6], Ds[6];
     plant_acc(G, &tr, qd, L0[0] * tau[0], L0[1] * tau[1], k1w, D0);
-    UNROLL
-    for (int i = 0; i < 3; i++) { x[i] = q[i] + half * qd[i]; w[i] = qd[i] + half * k1w[i]; }
-    UNROLL
-    for (int i = 0; i < 3; i++) k2q[i] = w[i];
-    Trig ts = trig(x[1], x[2]);
-    plant_acc(G, &ts, w, L1[0] * tau[0], L1[1] * tau[1], k2w, Ds);
-    UNROLL
-    for (int i = 0; i < 3; i++) { x[i] = q[i] + half * k2q[i]; w[i] = qd[i] + half * k2w[i]; }
-    UNROLL
-    for (int i = 0; i < 3; i++) k3q[i] = w[i];
-    ts = trig(x[1], x[2]);
-    plant_acc(G, &ts, w, L1[0] * tau[0], L1[1] * tau[1], k3w, Ds);
-    UNROLL
-    for (int i = 0; i < 3; i++) { x[i] = q[i] + dt * k3q[i]; w[i] = qd[i] + dt * k3w[i]; }
-    UNROLL
-    for (int i = 0; i < 3; i++) k4q[i] = w[i];
-    ts = trig(x[1], x[2]);
-    plant_acc(G, &ts, w, L2[0] * tau[0], L2[1] * tau[1], k4w, Ds);
+    rk4_stage(G, q, qd, qd, k1w, half, L1[0] * tau[0], L1[1] * tau[1], k2q, k2w, Ds);
+    rk4_stage(G, q, qd, k2q, k2w, half, L1[0] * tau[0], L1[1] * tau[1], k3q, k3w, Ds);
+    rk4_stage(G, q, qd, k3q, k3w, dt, L2[0] * tau[0], L2[1] * tau[1], k4q, k4w, Ds);
     REAL q_new[3], qd_new[3];
     UNROLL
     for (int i = 0; i < 3; i++) {
@@ -677,8 +590,8 @@ static void load_lane(Group *g, int l, const REAL *s, const Uni *u, int smftc) {
         const int faulty = lam < 1;
         g->faulty[i][l] = faulty ? R(1.0) : R(0.0);
         if (faulty) { any = 1; t_post = t_post < tf ? t_post : tf; }
-        g->v[i][l] = smftc ? u->v0[i] : R(0.0);
-        g->lh[i][l] = smftc ? u->lh0[i] : R(1.0);
+        g->v[i][l] = smftc ? u->k.v0[i] : R(0.0);
+        g->lh[i][l] = smftc ? u->k.lh0[i] : R(1.0);
         g->sse[i][l] = g->sse_post[i][l] = g->sse_last[i][l] = 0;
         g->max_e[i][l] = g->max_e_post[i][l] = g->itae[i][l] = g->itae_post[i][l] = 0;
         g->max_tau[i][l] = g->effort[i][l] = g->tv[i][l] = g->tau_prev[i][l] = 0;
@@ -693,34 +606,21 @@ static void load_lane(Group *g, int l, const REAL *s, const Uni *u, int smftc) {
     g->alive[l] = R(1.0);
 }
 
-/* Final metrics of lane l (closed_loop.c's "finish"). */
+/* Final metrics of lane l (the header's finish_metrics on the lane's accumulators). */
 static void finish_lane(const Group *g, int l, const Uni *u, REAL *out) {
-    const REAL T = u->T, dt = u->dt, inf = R(INFINITY);
-    const int bad = g->status[l] != R(ST_OK);
-    const REAL span_post = nmax(T - g->t_post[l], dt), span_last = nmax(T - u->t_last, dt);
-    const REAL never_t = T - R(1.5) * dt;
+    Acc m;
     for (int i = 0; i < 2; i++) {
-        out[M_RMS + i] = bad ? inf : SQRT(g->sse[i][l] / T);
-        out[M_RMS_POST + i] = bad ? inf : SQRT(g->sse_post[i][l] / span_post);
-        out[M_RMS_LAST + i] = bad ? inf : SQRT(g->sse_last[i][l] / span_last);
-        out[M_MAXE + i] = bad ? inf : g->max_e[i][l];
-        out[M_MAXE_POST + i] = bad ? inf : g->max_e_post[i][l];
-        out[M_ITAE + i] = bad ? inf : g->itae[i][l];
-        out[M_ITAE_POST + i] = bad ? inf : g->itae_post[i][l];
-        out[M_MAXTAU + i] = g->max_tau[i][l];
-        out[M_EFFORT + i] = g->effort[i][l];
-        out[M_CHAT + i] = g->tv[i][l] / T;
-        out[M_LAMERR + i] = bad ? inf : g->lam_err[i][l] / span_last;
-        REAL settle = R(NAN);
-        if (g->faulty[i][l] != 0) {
-            settle = nmax(g->last_out[i][l] + dt - g->tf[i][l], R(0.0));
-            if (g->last_out[i][l] >= never_t) settle = inf;
-        }
-        out[M_SETTLE + i] = bad ? inf : settle;
+        m.sse[i] = g->sse[i][l]; m.sse_post[i] = g->sse_post[i][l];
+        m.sse_last[i] = g->sse_last[i][l]; m.max_e[i] = g->max_e[i][l];
+        m.max_e_post[i] = g->max_e_post[i][l]; m.itae[i] = g->itae[i][l];
+        m.itae_post[i] = g->itae_post[i][l]; m.max_tau[i] = g->max_tau[i][l];
+        m.effort[i] = g->effort[i][l]; m.tv[i] = g->tv[i][l]; m.lam_err[i] = g->lam_err[i][l];
+        m.last_out[i] = g->last_out[i][l]; m.tf[i] = g->tf[i][l];
+        m.faulty[i] = g->faulty[i][l] != 0;
     }
-    out[M_MAXMOM] = g->max_mom[l];
-    out[M_STATUS] = g->status[l];
-    out[M_TFAIL] = g->t_fail[l];
+    m.t_post = g->t_post[l]; m.max_mom = g->max_mom[l]; m.t_fail = g->t_fail[l];
+    m.status = (int)g->status[l];
+    finish_metrics(&m, u->T, u->dt, u->t_last, out);
 }
 
 /* ------------------------------------------------------------------------------------
@@ -730,12 +630,9 @@ static void finish_lane(const Group *g, int l, const Uni *u, REAL *out) {
 typedef struct {
     const REAL *scen;
     const Uni *u;
-    int kind, sign, n, n_steps, n_groups;
+    int kind, sign, n, n_steps;
     REAL *out;
-#ifndef CL_NO_THREADS
-    pthread_mutex_t lock;
-#endif
-    int next;
+    Queue q; /* over the groups */
 } Job;
 
 static void run_group(const Job *job, int gi, Group *g) {
@@ -752,22 +649,10 @@ static void run_group(const Job *job, int gi, Group *g) {
         finish_lane(g, l, job->u, job->out + (size_t)(first + l) * CL_NM);
 }
 
-static int take_next(Job *job) {
-    int i;
-#ifndef CL_NO_THREADS
-    pthread_mutex_lock(&job->lock);
-#endif
-    i = job->next < job->n_groups ? job->next++ : -1;
-#ifndef CL_NO_THREADS
-    pthread_mutex_unlock(&job->lock);
-#endif
-    return i;
-}
-
 static void *worker(void *arg) {
     Job *job = (Job *)arg;
     Group g; /* ~6-12 KB: stays in L1 for the whole horizon */
-    for (int i = take_next(job); i >= 0; i = take_next(job)) run_group(job, i, &g);
+    for (int i = queue_take(&job->q); i >= 0; i = queue_take(&job->q)) run_group(job, i, &g);
     return NULL;
 }
 
@@ -796,17 +681,11 @@ static int make_uni(const REAL *ctrl, const REAL *model, const REAL *opts, REAL 
     *sign = (int)ctrl[C_SIGN];
     if (*kind == K_SMFTC && (*sign < SG_HARD || *sign > SG_SAT)) return -1;
     link_gram(model, u->Gm);
-    u->k1[0] = ctrl[C_K11]; u->k1[1] = ctrl[C_K12];
-    u->k2[0] = ctrl[C_K21]; u->k2[1] = ctrl[C_K22];
-    u->gain = ctrl[C_ALPHA] * ctrl[C_GAMMA];
-    u->eps = ctrl[C_EPS];
-    u->v0[0] = ctrl[C_V0]; u->v0[1] = ctrl[C_V0b];
-    u->lh0[0] = ctrl[C_LH0]; u->lh0[1] = ctrl[C_LH0b];
+    read_gains(ctrl, &u->k);
     const int has_bounds = ctrl[C_HASB] != 0;
     u->lo = has_bounds ? ctrl[C_LO] : R(-INFINITY);
     u->hi = has_bounds ? ctrl[C_HI] : R(INFINITY);
     u->iwidth = R(1.0) / ctrl[C_SIGNW];
-    u->kp = ctrl[C_KP]; u->kv = ctrl[C_KV];
     u->dt = dt; u->half = R(0.5) * dt; u->sixth = dt / 6;
     u->T = t_final; u->t_last = t_final - opts[O_WINDOW];
     u->e_max = opts[O_EMAX]; u->qd_max = opts[O_QDMAX]; u->tau_max = opts[O_TAUMAX];
@@ -824,26 +703,8 @@ CL_EXPORT int CL_NAME(rollout_batch)(const REAL *scen, int n, const REAL *ctrl,
     if (make_uni(ctrl, model, opts, t_final, dt, &u, &job.kind, &job.sign) != 0) return -1;
     if (n == 0) return 0;
     job.scen = scen; job.u = &u; job.n = n; job.n_steps = n_steps;
-    job.n_groups = (n + W - 1) / W;
-    job.out = metrics_out; job.next = 0;
-    if (n_threads < 1) n_threads = 1;
-    if (n_threads > job.n_groups) n_threads = job.n_groups;
-#ifdef CL_NO_THREADS
-    (void)n_threads;
-    worker(&job);
-#else
-    pthread_mutex_init(&job.lock, NULL);
-    enum { MAX_THREADS = 256 };
-    pthread_t th[MAX_THREADS];
-    int started = 0;
-    if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;
-    for (int i = 0; i < n_threads - 1; i++) {
-        if (pthread_create(&th[started], NULL, worker, &job) != 0) break; /* run with fewer */
-        started++;
-    }
-    worker(&job); /* the caller's thread works too */
-    for (int i = 0; i < started; i++) pthread_join(th[i], NULL);
-    pthread_mutex_destroy(&job.lock);
-#endif
+    job.q.n = (n + W - 1) / W;
+    job.out = metrics_out;
+    run_threads(worker, &job, &job.q, n_threads);
     return 0;
 }
