@@ -34,10 +34,20 @@ _RESULT_SETTINGS = ("window", "lam_band", "bounds", "success_tol")
 # --------------------------------------------------------------------------- sweep options
 
 
+class _AppendOver(argparse.Action):
+    """append, but the first use replaces the default (e.g. the saved options of a
+    --resume) instead of extending it."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        items = getattr(namespace, self.dest, None)
+        items = [] if items is None or items is self.default else list(items)
+        setattr(namespace, self.dest, items + [values])
+
+
 def add_arguments(p) -> None:
     """The sign-off options of the sweep parser."""
     g = p.add_argument_group("sign-off (docs/sweeps.md#sign-off)")
-    g.add_argument("--require", action="append", default=None, metavar="EXPR",
+    g.add_argument("--require", action=_AppendOver, default=None, metavar="EXPR",
                    help="requirement METRIC OP VALUE over the per-scenario metrics, e.g. "
                         "max_tau<=300, rms_post<=0.05, status==ok (repeatable; default: "
                         "the success rule status==ok and rms_last<0.01)")
