@@ -76,6 +76,35 @@ def spearman(x, y) -> float:
     return float(rx @ ry / den) if den > 0 else float("nan")
 
 
+class _Ranks:
+    """Spearman's rho of many inputs against many targets with each array ranked once
+    (where a target has NaN, its pairs are dropped and the inputs ranked again for it)."""
+
+    def __init__(self, inputs: dict):
+        self.x = {k: np.asarray(v, dtype=float) for k, v in inputs.items()}
+        self._full = {}
+
+    @staticmethod
+    def centred(a):
+        r = rankdata(a)
+        return r - r.mean()
+
+    def target(self, y):
+        """What :meth:`rho` needs of a target: its centred ranks, or None if it has NaN."""
+        y = np.asarray(y, dtype=float)
+        return None if np.isnan(y).any() or y.size < 3 else self.centred(y)
+
+    def rho(self, name, y, ry) -> float:
+        x = self.x[name]
+        if ry is None or np.isnan(x).any():
+            return spearman(x, y)
+        if name not in self._full:
+            self._full[name] = self.centred(x)
+        rx = self._full[name]
+        den = math.sqrt(float(rx @ rx) * float(ry @ ry))
+        return float(rx @ ry / den) if den > 0 else float("nan")
+
+
 def decile_failure_rates(x, failed) -> dict:
     """Failure rate in each decile bin of input ``x`` (bins by the sample's deciles; an
     input with mass points, e.g. lam = 1 on healthy joints, gets fewer, merged bins)."""
@@ -112,16 +141,23 @@ def failure_drivers(cols: dict, requirements, passed: dict, margins: dict,
     n, k = failed.size, int(failed.sum())
     names = dispersed_inputs(cols)
     mvals = {m: metric_values(parse_requirement(f"{m}<=0"), cols) for m in metrics}
-    inputs = {}
+    ranks = _Ranks({name: cols[name] for name in names})
+    inputs = {name: {"unit": INPUTS[name], "rho_failed": None, "rho_margin": {},
+                     "rho_metric": {}} for name in names}
+    fail_f = failed.astype(float)
+    targets = ([("rho_failed", None, fail_f)] if 0 < k < n else []) + \
+        [("rho_margin", r.text, np.asarray(margins[r.text], float)) for r in requirements] + \
+        [("rho_metric", m, v) for m, v in mvals.items()]
+    for slot, key, y in targets:  # target-major: each target ranked once
+        ry = ranks.target(y)
+        for name in names:
+            rho = ranks.rho(name, y, ry)
+            if key is None:
+                inputs[name][slot] = rho
+            else:
+                inputs[name][slot][key] = rho
     for name in names:
-        x = np.asarray(cols[name], dtype=float)
-        inputs[name] = {
-            "unit": INPUTS[name],
-            "rho_failed": spearman(x, failed) if 0 < k < n else None,
-            "rho_margin": {r.text: spearman(x, margins[r.text]) for r in requirements},
-            "rho_metric": {m: spearman(x, v) for m, v in mvals.items()},
-            "deciles": decile_failure_rates(x, failed),
-        }
+        inputs[name]["deciles"] = decile_failure_rates(np.asarray(cols[name], float), failed)
     if 0 < k < n:
         key = lambda nm: abs(inputs[nm]["rho_failed"] or 0.0)
         basis = "failing"

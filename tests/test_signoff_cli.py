@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 import scipy.stats as st
 
-from spacejax import sweep as sw
+from spacejax.cli import sweep as sw
 from spacejax.drivers import failure_drivers, rankdata, spearman
 from spacejax.requirements import evaluate, parse_requirements
 
@@ -240,6 +240,11 @@ def test_planted_driver_is_ranked_first_synthetic():
     p, m = evaluate(r, cols)
     d = failure_drivers(cols, [r], {"all": p, r.text: p}, {r.text: m}, metrics=("max_tau",))
     assert d["ranking"][0] == "omega_2" and "J2" not in d["ranking"]
+    for k in d["ranking"]:  # each array ranked once inside: the same numbers as scipy
+        assert d["inputs"][k]["rho_failed"] == pytest.approx(
+            st.spearmanr(cols[k], ~p).statistic, rel=1e-12)
+        assert d["inputs"][k]["rho_margin"][r.text] == pytest.approx(
+            st.spearmanr(cols[k], m).statistic, rel=1e-12)
     assert d["sentence"].startswith(f"The strongest driver of the {int((~p).sum())} failures "
                                     f"in {n} scenarios is omega_2")
     dec = d["inputs"]["omega_2"]["deciles"]
