@@ -17,10 +17,21 @@ COMMANDS = (
      "Monte-Carlo fault sweep of a controller: scenarios.csv, summary.json, figures"),
     ("python -m tuning.optimize --out DIR", "tuning.optimize",
      "constrained SMFTC gain tuning (CMA-ES): tuned_gains.json, report.md, figures"),
+    ("python -m tuning.robustness", "tuning.robustness",
+     "re-check tuned gains on scenario distributions the tuner never saw"),
+    ("python -m tuning.gradcheck", "tuning.gradcheck",
+     "gradient estimators of the true-sign objective against finite differences"),
+    ("python -m benchmarks.run --profile quick", "benchmarks.run",
+     "throughput, NumPy / C baselines, gradient and compile benchmarks (source checkout)"),
+    ("python -m benchmarks.scale --out DIR", "benchmarks.scale",
+     "wall time and peak memory of the sweep CLI at 10^4 .. 10^6 scenarios (source checkout)"),
+    ("python -m benchmarks.table_formats SWEEP_DIR", "benchmarks.table_formats",
+     "CSV against Parquet for a sweep's per-scenario table: size, write and load times"),
 )
 
 DOCS = (
     ("README.md", "overview and set-up"),
+    ("docs/README.md", "index of the guides"),
     ("examples/quickstart.ipynb", "a guided tour: simulate, plot, vmap, gradients"),
     ("docs/api.md", "every public name, with shapes, units and examples"),
     ("docs/model.md", "the dynamics, assumptions and the paper's misprints"),
@@ -29,6 +40,8 @@ DOCS = (
     ("docs/sweeps.md", "python -m spacejax.sweep and spacejax.sweep"),
     ("docs/scaling.md", "several devices and hosts"),
     ("docs/tuning.md", "python -m tuning.optimize and the tuning package"),
+    ("docs/performance.md", "throughput, the XLA setting and how the rollout got there"),
+    ("benchmarks/results/README.md", "the stored benchmark reports and which document cites each"),
 )
 _CHECKOUT = Path(__file__).resolve().parent.parent  # the repository, for an editable install
 
@@ -52,7 +65,7 @@ def usage() -> str:
     lines = [f"spacejax {__version__}: free-floating space robot with actuator faults, SMFTC "
              "and CTC, in JAX.", "", "commands (each takes --help):"]
     for cmd, module, what in COMMANDS:
-        note = "" if _available(module) else " [not installed in this checkout yet]"
+        note = "" if _available(module) else " [not in this installation]"
         lines.append(f"  {cmd:<{width}}  {what}{note}")
     docs = _docs()
     dwidth = max(len(p) for p, _ in docs)

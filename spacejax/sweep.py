@@ -14,8 +14,9 @@ re-simulation.
   ``shard_map`` program has other last bits than the single-device one).
 
 Scenario distributions are in :mod:`spacejax.scenarios`, envelopes in
-:mod:`spacejax.envelope`, figures in :mod:`spacejax.plots` and the command line in
-:mod:`spacejax.cli.sweep`; their names stay importable from here. See docs/sweeps.md.
+:mod:`spacejax.envelope`, figures in :mod:`spacejax.plots` (their old names stay importable
+from here) and the command line in :mod:`spacejax.cli.sweep`, which this module never imports
+(``python -m spacejax.sweep`` runs it). See docs/sweeps.md.
 """
 
 from __future__ import annotations
@@ -51,8 +52,8 @@ except AttributeError:  # pragma: no cover - older JAX
 
 __all__ = [
     "ScenarioDistribution", "Scenarios", "sample_scenarios", "make_controller", "CONTROLLERS",
-    "run_sweep", "SweepResult", "envelope_grid", "EnvelopeGrid", "resimulate", "load_gains",
-    "SUCCESS_TOL", "shard_batch", "main", "SweepInterrupted", "ShortSweepWarning",
+    "run_sweep", "SweepResult", "resimulate", "load_gains",
+    "SUCCESS_TOL", "shard_batch", "SweepInterrupted", "ShortSweepWarning",
 ]
 
 CONTROLLERS = ("smftc", "smftc-literal", "ctc")
@@ -448,26 +449,22 @@ def resimulate(scenarios: Scenarios, idx, controller, *, t_final=30.0, dt=1e-3, 
     return [jax.tree_util.tree_map(lambda a: a[j], out) for j in range(len(idx))]
 
 
-def main(argv=None) -> int:
-    """``python -m spacejax.sweep`` (see :func:`spacejax.cli.sweep.main`)."""
-    from .cli.sweep import main as cli_main
-
-    return cli_main(argv)
+_MOVED = {"main": "spacejax.cli.sweep.main", "envelope_grid": "spacejax.envelope_grid",
+          "EnvelopeGrid": "spacejax.EnvelopeGrid"}  # gone from here: no import circles
 
 
-def __getattr__(name):  # old import paths: spacejax.sweep.envelope_grid, figure_* ...
-    if name in ("envelope_grid", "EnvelopeGrid"):
-        from . import envelope
-
-        return getattr(envelope, name)
+def __getattr__(name):  # old import paths of the sweep figures: spacejax.sweep.figure_*
     if name in ("figure_histograms", "figure_envelope", "figure_worst"):
         from . import plots
 
         return getattr(plots, name)
+    if name in _MOVED:
+        raise AttributeError(f"spacejax.sweep.{name} has moved: use {_MOVED[name]}")
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-if __name__ == "__main__":
-    from .cli.common import run_main
+if __name__ == "__main__":  # python -m spacejax.sweep: the library module never imports its CLI
+    from spacejax.cli.common import run_main
+    from spacejax.cli.sweep import PROG, main
 
-    sys.exit(run_main("python -m spacejax.sweep", main))
+    sys.exit(run_main(PROG, main))

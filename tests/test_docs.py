@@ -97,6 +97,33 @@ def test_scaling_md_fake_devices_run(tmp_path):
     assert "2 devices:" in r.stdout and "run_sweep on 2 devices" in r.stdout, r.stdout
 
 
+# --------------------------------------------------------------------------- sweeps.md
+
+
+@pytest.mark.slow  # ~1 min: a small sweep CLI run and one re-simulation
+def test_sweeps_md_pandas_block_runs(tmp_path):
+    """The pandas block of docs/sweeps.md on a real (small) sweep: reads the CSV and the
+    summary, filters the failures and re-simulates the worst one bit for bit."""
+    pytest.importorskip("pandas")
+    blocks = python_blocks(DOCS / "sweeps.md", "pandas")
+    assert len(blocks) == 1 and "read_csv" in blocks[0][0]
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env.update(MPLBACKEND="Agg", JAX_PLATFORMS="cpu")
+    sweep = subprocess.run(
+        [sys.executable, "-m", "spacejax.sweep", "--out", "out/sweep", "--n", "24",
+         "--t-final", "20", "--onset-min", "2", "--onset-max", "8", "--lam-min", "0.02",
+         "--worst", "0", "--quiet"], cwd=tmp_path, env=env, capture_output=True, text=True,
+        timeout=900)
+    assert sweep.returncode == 0, sweep.stderr[-3000:]
+    script = tmp_path / "pandas_example.py"
+    script.write_text(as_script(DOCS / "sweeps.md", blocks))
+    r = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-6000:]
+    n_failed = int(r.stdout.split(" failures:")[0].split()[-1])
+    assert 0 < n_failed < 24, r.stdout  # the block ran on failures and successes
+
+
 # --------------------------------------------------------------------------- python -m spacejax
 
 
@@ -120,3 +147,191 @@ def test_python_m_spacejax_lists_commands():
 def test_python_m_spacejax_bad_argument():
     r = _run_main("--bogus")
     assert r.returncode == 2 and "spacejax: error:" in r.stderr and r.stdout == ""
+
+
+def _entry_points():
+    """Every ``python -m X`` of the repository: the modules with a ``__main__`` guard in
+    spacejax/, tuning/ and benchmarks/ (private ``_x`` modules and the implementations in
+    spacejax/cli/, which run as spacejax.sweep and spacejax.paper, left out)."""
+    found = []
+    for pkg in ("spacejax", "tuning", "benchmarks"):
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            rel = path.relative_to(ROOT).with_suffix("")
+            if (path.name.startswith("_") or rel.parts[:2] == ("spacejax", "cli")
+                    or 'if __name__ == "__main__"' not in path.read_text()):
+                continue
+            found.append(".".join(rel.parts))
+    return found
+
+
+def test_python_m_spacejax_lists_every_command():
+    from spacejax.__main__ import COMMANDS
+
+    listed = {module for _, module, _ in COMMANDS}
+    entry = _entry_points()
+    assert {"spacejax.sweep", "spacejax.paper", "tuning.optimize", "tuning.gradcheck",
+            "benchmarks.run"} <= set(entry), entry
+    assert set(entry) <= listed, f"not listed by python -m spacejax: {set(entry) - listed}"
+    out = _run_main().stdout
+    for cmd, module, _ in COMMANDS:
+        assert cmd.startswith(f"python -m {module}") and cmd in out, cmd
+
+
+# --------------------------------------------------------------------------- imports
+
+
+def _import_graph():
+    """{module: modules it imports} over spacejax/, from the source (function-level imports
+    included, ``if __name__ == "__main__":`` blocks left out: they run only as a script)."""
+    import ast
+
+    mods = {}
+    for path in sorted((ROOT / "spacejax").rglob("*.py")):
+        parts = list(path.relative_to(ROOT).with_suffix("").parts)
+        mods[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    graph = {}
+    for mod, path in mods.items():
+        tree = ast.parse(path.read_text())
+        script = {id(n) for top in tree.body if isinstance(top, ast.If)
+                  and "__name__" in ast.unparse(top.test) for n in ast.walk(top)}
+        pkg = mod.split(".") if path.name == "__init__.py" else mod.split(".")[:-1]
+        deps = set()
+        for node in ast.walk(tree):
+            if id(node) in script:
+                continue
+            if isinstance(node, ast.Import):
+                deps |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                base = (pkg[:len(pkg) - node.level + 1] if node.level else [])
+                src = ".".join(base + ([node.module] if node.module else []))
+                subs = {f"{src}.{a.name}" for a in node.names} & set(mods)
+                deps |= subs if len(subs) == len(node.names) else subs | {src}
+        graph[mod] = (deps & set(mods)) - {mod}
+    return graph
+
+
+def _cycles(graph):
+    """The strongly connected components of more than one module (Tarjan)."""
+    index, low, stack, out = {}, {}, [], []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while not comp or comp[-1] != v:
+                comp.append(stack.pop())
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_import_graph_finds_a_planted_cycle():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert _cycles(graph) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_library_modules_never_import_the_command_line():
+    graph = _import_graph()
+    assert "spacejax.cli.sweep" in graph and "spacejax.sweep" in graph
+    # spacejax.paper is nothing but the entry point of its CLI (python -m spacejax.paper)
+    shims = {"spacejax.paper", "spacejax.__main__"}
+    bad = {m: sorted(d for d in deps if d.startswith("spacejax.cli"))
+           for m, deps in graph.items() if not m.startswith("spacejax.cli") and m not in shims}
+    assert not {m: d for m, d in bad.items() if d}, bad
+
+
+def test_no_import_cycles():
+    cycles = _cycles(_import_graph())
+    assert not cycles, f"modules that import each other (directly or around a circle): {cycles}"
+
+
+# --------------------------------------------------------------------------- links, indexes
+
+
+_LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
+
+
+def _markdown_files():
+    files = [ROOT / "README.md", *sorted(DOCS.glob("*.md")),
+             *sorted((ROOT / "benchmarks").rglob("*.md")), *sorted((ROOT / "examples").glob("*.md"))]
+    return [f for f in files + [ROOT / "CONTRIBUTING.md"] if f.is_file()]
+
+
+def _slug(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading."""
+    text = re.sub(r"[`*_]|<[^>]+>", "", heading.strip().lower())
+    return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+
+
+def _anchors(path: Path):
+    text = re.sub(r"^```.*?^```", "", path.read_text(), flags=re.S | re.M)
+    return {_slug(m.group(1)) for m in re.finditer(r"^#{1,6} (.+)$", text, flags=re.M)}
+
+
+def _links(path: Path):
+    text = re.sub(r"^```.*?^```", "", path.read_text(), flags=re.S | re.M)
+    return [m.group(1) for m in _LINK.finditer(text)]
+
+
+def test_markdown_links_resolve():
+    assert _slug("How a sweep runs") == "how-a-sweep-runs"
+    assert _slug("Scale: 10^4 to 10^6 scenarios") == "scale-104-to-106-scenarios"
+    broken = []
+    for md in _markdown_files():
+        for link in _links(md):
+            if re.match(r"[a-z]+:", link):  # http:, https:, mailto:
+                continue
+            target, _, anchor = link.partition("#")
+            dest = (md.parent / target).resolve() if target else md
+            if not dest.exists():
+                broken.append(f"{md.relative_to(ROOT)}: {link} (no such file)")
+            elif anchor and dest.suffix == ".md" and anchor not in _anchors(dest):
+                broken.append(f"{md.relative_to(ROOT)}: {link} (no such heading)")
+    assert not broken, "\n".join(broken)
+
+
+def test_docs_are_guides_and_results_are_indexed():
+    """docs/ holds guides (one line each in docs/README.md); generated reports live in
+    benchmarks/results/, each listed in its README.md with the documents citing it."""
+    index = (DOCS / "README.md").read_text()
+    guides = sorted(p.name for p in DOCS.glob("*.md") if p.name != "README.md")
+    assert len(guides) >= 8
+    for g in guides:
+        lines = [ln for ln in index.splitlines() if f"]({g})" in ln]
+        assert len(lines) == 1, f"docs/README.md should list {g} on one line, found {lines}"
+    generated = [p.name for p in DOCS.iterdir() if re.search(r"_20\d{6}|\.json$", p.name)]
+    assert not generated, f"dated or generated files in docs/: {generated}"
+
+    results = ROOT / "benchmarks" / "results"
+    rows = {}
+    for line in (results / "README.md").read_text().splitlines():
+        m = re.match(r"\| \[([^\]]+)\]\(", line)
+        if m:
+            rows[m.group(1)] = line.rsplit("|", 2)[-2]
+    stored = sorted({p.name.split(".")[0] for p in results.iterdir()
+                     if p.is_file() and not p.name.startswith((".", "README"))})
+    assert sorted(Path(r).stem for r in rows) == stored, (sorted(rows), stored)
+    for md in _markdown_files():
+        if md == results / "README.md":
+            continue
+        if md.parent == results:
+            cited = [ln for ln in _links(md)]
+        else:
+            cited = [ln for ln in _links(md) if "benchmarks/results/" in ln]
+        for link in cited:
+            name = Path(link.partition("#")[0]).name
+            if name in rows:
+                assert md.name in rows[name], f"{name}: cited by {md.relative_to(ROOT)}, " \
+                                              f"which its row in the index does not name"

@@ -19,6 +19,7 @@ import pytest
 
 import spacejax as sj
 from spacejax import sweep as sw
+from spacejax.cli import sweep as sweep_cli
 from spacejax.rollout import BOUND, NONFINITE, OK
 
 T, DT = 2.0, 4e-3  # 500 steps
@@ -267,7 +268,7 @@ def test_resimulate_worst_gives_full_trajectories_with_the_sweep_metrics(result)
 
 
 def test_envelope_onset_grid():
-    env = sw.envelope_grid("onset", x=[0.3, 1.0], y=[0.5, 1.0], joint=2, controllers=("smftc",),
+    env = sj.envelope_grid("onset", x=[0.3, 1.0], y=[0.5, 1.0], joint=2, controllers=("smftc",),
                            t_final=T, dt=DT, chunk_size=4)
     assert env.grid("smftc").shape == (2, 2)
     lam = env.results["smftc"].scenarios.fault.lam.reshape(2, 2, 2)
@@ -297,7 +298,7 @@ def test_cli_small_run_writes_csv_json_figures(tmp_path, capsys):
     gains.write_text(json.dumps({"gains": {k: float(getattr(g, k)) for k in GAIN_FIELDS},
                                  "loss": 1.0}))
     out = tmp_path / "out"
-    rc = sw.main(["--n", "4", "--t-final", str(T), "--dt", str(DT), "--chunk-size", "4",
+    rc = sweep_cli.main(["--n", "4", "--t-final", str(T), "--dt", str(DT), "--chunk-size", "4",
                   "--dtype", "float64", "--seed", "7", "--out", str(out), "--gains", str(gains),
                   "--worst", "2", "--grid", "--grid-size", "2", "--payload", "0.1",
                   "--onset-min", "0.2", "--onset-max", "1.5", "--ramp-min", "0.1",
@@ -349,7 +350,7 @@ def test_cli_bad_options_exit_2_with_one_line(argv, tmp_path, capsys):
     argv = [str(g) if a == "GAINS" else a for a in argv]
     if argv:
         argv = argv + ["--out", str(tmp_path / "o")]
-    rc = sw.main(argv)
+    rc = sweep_cli.main(argv)
     cap = capsys.readouterr()
     assert rc == 2
     lines = cap.err.strip().splitlines()
@@ -425,15 +426,15 @@ def test_cli_lam_bounds_come_from_the_gains_file_unless_given(tmp_path, capsys):
     base = ["--n", "2", "--t-final", "0.2", "--worst", "0", "--quiet", "--gains", str(gains)]
     for extra, want in (([], [0.02, 2.0]), (["--lam-bounds", "0.05,1.5"], [0.05, 1.5])):
         out = tmp_path / f"o{len(extra)}"
-        assert sw.main(base + extra + ["--out", str(out)]) == 0
+        assert sweep_cli.main(base + extra + ["--out", str(out)]) == 0
         assert json.loads((out / "summary.json").read_text())["config"]["lam_bounds"] == want
     out = tmp_path / "plain"
-    assert sw.main(["--n", "2", "--t-final", "0.2", "--worst", "0", "--quiet", "--out", str(out)]) == 0
+    assert sweep_cli.main(["--n", "2", "--t-final", "0.2", "--worst", "0", "--quiet", "--out", str(out)]) == 0
     assert json.loads((out / "summary.json").read_text())["config"]["lam_bounds"] == [0.1, 2.0]
     capsys.readouterr()
     for bad in (["--lam-bounds", "0.3,0.1"], ["--lam-bounds", "x"],
                 ["--controller", "smftc-literal", "--lam-bounds", "0.02,2"]):
-        rc = sw.main(["--n", "2", "--t-final", "0.2", "--out", str(tmp_path / "bad")] + bad)
+        rc = sweep_cli.main(["--n", "2", "--t-final", "0.2", "--out", str(tmp_path / "bad")] + bad)
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 2 and len(err) == 1 and "--lam-bounds" in err[0], err
     assert not (tmp_path / "bad").exists()
@@ -443,7 +444,7 @@ def test_cli_existing_out_dir_needs_force(tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()
     (out / "keep.txt").write_text("precious")
-    rc = sw.main(["--n", "2", "--out", str(out)])
+    rc = sweep_cli.main(["--n", "2", "--out", str(out)])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--force" in err[0]
     assert sorted(os.listdir(out)) == ["keep.txt"]
@@ -520,7 +521,7 @@ def test_initial_state_distribution_is_validated(kw, msg):
 
 
 def test_cli_lam_hat0_flag_is_validated(tmp_path, capsys):
-    rc = sw.main(["--lam-hat0", "1.0", "--out", str(tmp_path / "o")])
+    rc = sweep_cli.main(["--lam-hat0", "1.0", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--lam-hat0" in err[0]
 
@@ -579,16 +580,16 @@ def test_resume_refuses_a_missing_other_or_corrupt_store(tmp_path, capsys):
     base = ["--n", "6", "--t-final", "0.2", "--chunk-size", "2", "--worst", "0", "--quiet",
             "--onset-min", "0.05", "--onset-max", "0.1"]
     out = tmp_path / "o"
-    assert sw.main(base + ["--out", str(tmp_path / "none"), "--resume"]) == 2
+    assert sweep_cli.main(base + ["--out", str(tmp_path / "none"), "--resume"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "holds no interrupted sweep" in err[0]
-    assert sw.main(base + ["--out", str(out)]) == 0
+    assert sweep_cli.main(base + ["--out", str(out)]) == 0
     capsys.readouterr()
-    rc = sw.main(base[:1] + ["7"] + base[2:] + ["--out", str(out), "--resume"])  # other --n
+    rc = sweep_cli.main(base[:1] + ["7"] + base[2:] + ["--out", str(out), "--resume"])  # other --n
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "another sweep" in err[0] and "n" in err[0]
     (out / "chunks" / "chunk_000001.npz").write_bytes(b"broken")
-    rc = sw.main(base + ["--out", str(out), "--resume"])
+    rc = sweep_cli.main(base + ["--out", str(out), "--resume"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "chunk_000001.npz is unreadable" in err[0]
 
@@ -596,10 +597,10 @@ def test_resume_refuses_a_missing_other_or_corrupt_store(tmp_path, capsys):
 def test_force_removes_only_this_commands_outputs(tmp_path, capsys):
     out = tmp_path / "o"
     base = ["--n", "4", "--t-final", "0.2", "--chunk-size", "2", "--quiet", "--out", str(out)]
-    assert sw.main(base + ["--worst", "1"]) == 0
+    assert sweep_cli.main(base + ["--worst", "1"]) == 0
     assert (out / "worst.png").exists() and (out / "worst_trajectories.npz").exists()
     (out / "mine.txt").write_text("keep")
-    assert sw.main(base + ["--worst", "0", "--force"]) == 0
+    assert sweep_cli.main(base + ["--worst", "0", "--force"]) == 0
     capsys.readouterr()
     left = set(os.listdir(out))
     assert "mine.txt" in left and "worst.png" not in left and "worst_trajectories.npz" not in left
@@ -613,7 +614,7 @@ def test_force_removes_only_this_commands_outputs(tmp_path, capsys):
 def test_unusable_out_or_devices_get_one_line_before_any_work(argv, tmp_path, capsys):
     if "--out" not in argv:
         argv = argv + ["--out", str(tmp_path / "o")]
-    rc = sw.main(["--n", "2", "--t-final", "0.2"] + argv)
+    rc = sweep_cli.main(["--n", "2", "--t-final", "0.2"] + argv)
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "Traceback" not in err[0], err
 
