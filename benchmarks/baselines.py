@@ -330,6 +330,8 @@ class _Metrics:
         # NaN for a joint that never fails (not applicable), inf if it never settles
         settle = np.where(self.faulty, np.maximum(self.last_out + dt - self.t_onset, 0.0), np.nan)
         settle = np.where(self.faulty & never, np.inf, settle)
+        # -inf for a fault whose onset is past the last step (it never acted)
+        settle = np.where(self.faulty & (self.t_onset > T - 0.5 * dt), -np.inf, settle)
         return {
             "rms_error": inf(np.sqrt(self.sse / T)),
             "rms_error_post": inf(np.sqrt(self.sse_post / span(T - self.t_post)[..., None])),

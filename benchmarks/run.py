@@ -317,8 +317,14 @@ def configure(a) -> dict:
         cfg["controllers"] = a.controllers
         cfg["baselines"]["controllers"] = a.controllers
     if a.devices:
-        if any(d < 1 for d in a.devices):
-            raise ValueError("--devices must be >= 1")
+        from spacejax.xla import cpu_count
+
+        cores = cpu_count()
+        bad = [d for d in a.devices if not 1 <= d <= cores]
+        if bad:
+            raise ValueError(f"--devices {','.join(map(str, a.devices))} is invalid: each count "
+                             f"must be in 1 .. {cores} (the cores this process may use; more "
+                             f"host devices than cores measure only overhead)")
         cfg["devices"] = a.devices
     if a.batches:
         if any(b < 1 for b in a.batches):

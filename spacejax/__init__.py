@@ -3,7 +3,13 @@ joint-actuator gain faults and the adaptive sliding-mode fault-tolerant controll
 (SMFTC) of Lei & Chen."""
 
 # Re-exports only: importing spacejax changes no global state (XLA_FLAGS included; the
-# command-line tools call spacejax.xla.configure() themselves, see spacejax/xla.py).
+# command-line tools call spacejax.xla.configure() themselves, see spacejax/xla.py), except
+# under ``python -m spacejax.X`` / ``tuning.X``: there Ctrl-C becomes a flag before JAX is
+# imported (spacejax/_interrupt.py), so an interrupted start-up exits 130 in one line.
+from ._interrupt import _install_if_command_line
+
+_install_if_command_line()
+del _install_if_command_line
 from .dynamics import (angular_momentum, coriolis_matrix, energy, forward_dynamics,
                        inertia_coefficients, kinetic_energy, mass_matrix)
 from .joint import JointModel, base_rate, joint_accelerations, joint_inertia, joint_model

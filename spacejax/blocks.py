@@ -34,6 +34,8 @@ from typing import Callable, Iterator
 import jax
 import numpy as np
 
+from . import _interrupt
+
 #: every call's lane count is a multiple of this (the widest vector: 16 float32 in 512 bits)
 LANES = 16
 #: smallest block (kept for old imports: blocks are padded to LANES lanes anyway)
@@ -96,7 +98,8 @@ def compile_for(fn: Callable, example, devices) -> dict:
 
 
 def iter_blocks(fn: Callable | dict, host, n: int, *, block: int, devices=None, shared=(),
-                start: int = 0, ahead: int | None = None, threads: int = 1) -> Iterator[tuple[int, int, object]]:
+                start: int = 0, ahead: int | None = None, threads: int = 1,
+                which=None) -> Iterator[tuple[int, int, object]]:
     """Run ``fn(*shared, lanes)`` on every block of ``host``; yield ``(k, n_real, out)`` in
     block order, ``out`` the numpy outputs with the padding dropped.
 
@@ -113,7 +116,12 @@ def iter_blocks(fn: Callable | dict, host, n: int, *, block: int, devices=None, 
         core, with one compilation instead of one per device (docs/performance.md).
       shared: arguments common to every block (put on each device once).
       start: first block (to resume a stream).
+      which: the blocks to run, in this order (default ``start .. last``; e.g. the blocks
+        a resumed store lacks).
       ahead: blocks queued beyond the one being yielded (default 2 per thread).
+
+    Between blocks it polls Ctrl-C (:func:`spacejax._interrupt.check`, a no-op unless a
+    command line installed the handler) and raises ``Interrupted`` there.
     """
     block = check_block(block)
     threads = check_threads(threads)
@@ -121,6 +129,9 @@ def iter_blocks(fn: Callable | dict, host, n: int, *, block: int, devices=None, 
     if isinstance(fn, dict):
         devices = [d for d in devices if d in fn]
     total = n_blocks(n, block)
+    order = list(range(start, total)) if which is None else [int(k) for k in which]
+    if any(not 0 <= k < total for k in order):
+        raise ValueError(f"which = {order[:5]}... is invalid: blocks must be in [0, {total})")
     workers = len(devices) * threads
     ahead = 2 * workers if ahead is None else max(1, int(ahead))
     placed = {d: jax.device_put(shared, d) for d in devices}
@@ -142,12 +153,13 @@ def iter_blocks(fn: Callable | dict, host, n: int, *, block: int, devices=None, 
     pool = cf.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="spacejax-block")
     pending: dict = {}
     try:
-        nxt = start
-        for k in range(start, total):
-            while nxt < total and nxt <= k + ahead:
-                pending[nxt] = pool.submit(work, nxt)
+        nxt = 0
+        for pos, k in enumerate(order):
+            _interrupt.check("between blocks")
+            while nxt < len(order) and nxt <= pos + ahead:
+                pending[nxt] = pool.submit(work, order[nxt])
                 nxt += 1
-            out, real = pending.pop(k).result()
+            out, real = pending.pop(pos).result()
             yield k, real, out
     finally:  # Ctrl-C or an abandoned generator: drop what has not started, finish the rest
         for f in pending.values():

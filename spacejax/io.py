@@ -14,17 +14,19 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import json
 import math
 import os
 import tempfile
+import time
 
 import numpy as np
 
 from .controllers import SMFTCGains
 
 __all__ = ["to_jsonable", "from_jsonable", "write_json", "write_csv", "write_csv_columns",
-           "write_npz",
+           "write_npz", "sha256_file", "DirLock", "LockedError",
            "atomic_write", "load_gains", "gains_dict"]
 
 _NONFINITE = {"inf": math.inf, "-inf": -math.inf, "nan": math.nan}
@@ -65,11 +67,80 @@ def atomic_write(path, write, *, suffix: str = "") -> None:
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600: give the user's umask
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def sha256_file(path, *, block: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(block):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class LockedError(RuntimeError):
+    """Another live process holds the folder's lock."""
+
+
+class DirLock:
+    """One writer per folder: an exclusive ``flock`` on ``DIR/.spacejax.lock``, which holds
+    the owner's pid, command and start time. The kernel drops the lock when its process
+    ends, however it ends, so a stale file never blocks a new run (it is simply taken
+    over). :meth:`acquire` raises :class:`LockedError` naming the holder."""
+
+    NAME = ".spacejax.lock"
+
+    def __init__(self, directory, what: str = ""):
+        self.dir = os.fspath(directory)
+        self.path = os.path.join(self.dir, self.NAME)
+        self.what = what
+        self._fd = None
+
+    def acquire(self) -> "DirLock":
+        import fcntl
+
+        os.makedirs(self.dir, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            try:
+                with open(self.path) as fh:
+                    holder = fh.read().strip() or "unknown"
+            except OSError:
+                holder = "unknown"
+            raise LockedError(f"in use by another run ({holder}); wait for it to end or "
+                              f"choose another folder") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"pid {os.getpid()}, {self.what or 'spacejax'}, started "
+                     f"{time.strftime('%Y-%m-%d %H:%M:%S')}".encode())
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing drops the flock; the file may stay (harmless)
+            self._fd = None
+
+    def __enter__(self):
+        return self.acquire()
+
+    def __exit__(self, *exc):
+        self.release()
+        return False
 
 
 def write_json(path, obj, *, indent: int = 2) -> None:
@@ -131,6 +202,9 @@ def resolve_gains(path) -> str:
     """The file of a shipped name (``"default"``: the tuner's documented default run, in
     the ``tuning`` package installed with spacejax) unless a file of that name exists
     here; otherwise the path itself."""
+    if path is None or not isinstance(path, (str, os.PathLike)):
+        raise ValueError(f"gains = {path!r} is invalid: must be a file path or one of "
+                         f"{', '.join(SHIPPED_GAINS)}")
     if isinstance(path, str) and path in SHIPPED_GAINS and not os.path.exists(path):
         try:
             from importlib.resources import files
@@ -177,4 +251,7 @@ def load_gains(path) -> SMFTCGains:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ValueError(f"gains file {path!s}: {n} = {v!r} is invalid: must be a number")
         vals[n] = float(v)
-    return SMFTCGains(**vals)
+    try:
+        return SMFTCGains(**vals)
+    except ValueError as e:  # name the file, keep the field and the rule
+        raise ValueError(f"gains file {path!s}: {e}") from None

@@ -44,7 +44,9 @@ class Metrics(NamedTuple):
     lam_error_last: jax.Array  # (2,) mean |lam_hat - lam| over the last window
     lam_settling_time: jax.Array  # (2,) time after the joint's onset until |lam_hat - lam|
     #                              stays below ``lam_band`` [s]; inf if it never does,
-    #                              NaN for a joint that does not fail (not applicable)
+    #                              NaN for a joint that does not fail (not applicable),
+    #                              -inf for a fault whose onset is past the last step
+    #                              (it never acted within the run)
     max_momentum: jax.Array  # () max |D[0,:] qd| [kg m^2/s]
     status: jax.Array  # () int: 0 ok, 1 non-finite, 2 bound exceeded
     t_fail: jax.Array  # () time of divergence [s], inf if none
@@ -145,6 +147,8 @@ def finalize(acc: Accumulator, *, t_final, t_post, t_last, dt, fault) -> Metrics
     never_settled = acc.last_out >= t_final - 1.5 * dt
     settle = jnp.where(faulty, jnp.maximum(acc.last_out + dt - t_onset, 0.0), jnp.nan)
     settle = jnp.where(faulty & never_settled, jnp.inf, settle)
+    not_started = faulty & (t_onset > t_final - 0.5 * dt)  # no step at or after the onset
+    settle = jnp.where(not_started, -jnp.inf, settle)
     return Metrics(
         rms_error=bad(jnp.sqrt(acc.sse / t_final)),
         rms_error_post=bad(jnp.sqrt(acc.sse_post / span(t_final - t_post))),

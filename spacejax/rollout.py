@@ -247,7 +247,14 @@ def n_steps_for(t_final, dt) -> int:
     n = round(t_final / dt)
     if n < 1 or abs(n * dt - t_final) > 1e-9 * max(1.0, t_final):
         raise ValueError(f"t_final = {t_final!r} is invalid: must be a whole multiple of dt = {dt!r}")
+    if n > MAX_STEPS:
+        raise ValueError(f"t_final = {t_final!r} is invalid: {n} steps of dt = {dt!r}; a rollout "
+                         f"takes at most {MAX_STEPS} steps (its step counter is int32)")
     return n
+
+
+#: most steps of one rollout (the scan's int32 step counter)
+MAX_STEPS = 2 ** 31 - 1
 
 
 #: the rollout dtypes: float16 and bfloat16 overflow the bounds (1e6 N m) and lose momentum
@@ -316,6 +323,14 @@ def simulate(robot: RobotParams, controller, fault: FaultScenario | None = None,
                                    or n % checkpoint or not metrics_only):
         raise ValueError(f"checkpoint = {checkpoint!r} is invalid: must be a positive integer "
                          f"dividing the number of steps ({n}), with metrics_only=True")
+    bounds = tuple(bounds) if isinstance(bounds, (tuple, list)) else bounds
+    if not (isinstance(bounds, tuple) and len(bounds) == 3 and all(
+            isinstance(b, (int, float, np.floating, np.integer)) and not isinstance(b, bool)
+            and b > 0 for b in bounds)):  # NaN fails b > 0
+        raise ValueError(f"bounds = {bounds!r} is invalid: must be three numbers > 0 (max |e| "
+                         f"[rad], max |qd| [rad/s], max |tau| [N m]; inf for none)")
+    if not (isinstance(lam_band, (int, float, np.floating)) and lam_band > 0):
+        raise ValueError(f"lam_band = {lam_band!r} is invalid: must be a number > 0")
     fault = no_fault() if fault is None else fault
     reference = paper_reference() if reference is None else reference
     model = robot if model is None else model

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _interrupt
 from ._pytree import check_field, is_concrete, pytree_dataclass
 from .controllers import with_initial_state
 from .faults import FaultScenario
@@ -355,9 +356,25 @@ def _sample_batch(key, idx, dist, nominal):
 
 
 def _as_key(key):
-    if isinstance(key, (int, np.integer)):
+    if isinstance(key, (int, np.integer)) and not isinstance(key, bool):
+        if not 0 <= int(key) < 2 ** 63:
+            raise ValueError(f"key = {int(key)} is invalid: an int seed must be in [0, 2**63)")
         return jax.random.key(int(key))
-    return key
+    if isinstance(key, jax.Array) and (jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+                                       or (key.dtype == jnp.uint32 and key.shape == (2,))):
+        return key
+    raise ValueError(f"key = {key!r} is invalid: must be an int seed in [0, 2**63) or a JAX "
+                     f"PRNG key")
+
+
+def _x64():
+    """Context in which JAX computes in float64 (the sampler's precision, whatever the
+    caller's jax_enable_x64)."""
+    if hasattr(jax, "enable_x64"):
+        return jax.enable_x64(True)
+    from jax.experimental import enable_x64  # pragma: no cover - older JAX
+
+    return enable_x64()
 
 
 def sample_scenarios(key, n: int, dist: ScenarioDistribution | None = None, *, start: int = 0,
@@ -368,7 +385,9 @@ def sample_scenarios(key, n: int, dist: ScenarioDistribution | None = None, *, s
     ``key`` is a JAX PRNG key or an int seed. Scenario ``i`` uses ``fold_in(key, i)``: the
     same key gives the same scenarios, and ``sample_scenarios(key, n)`` equals the
     concatenation of any split into ``start`` ranges (e.g. one per host). Values are drawn in
-    JAX's default float dtype (float64 with x64 enabled).
+    float64 whatever ``jax_enable_x64`` says (the sampler switches x64 on for itself): the
+    same seed gives the same scenarios in every process, and the rollouts cast them to
+    their own dtype.
     """
     dist = ScenarioDistribution() if dist is None else dist
     if not isinstance(dist, ScenarioDistribution):
@@ -377,18 +396,24 @@ def sample_scenarios(key, n: int, dist: ScenarioDistribution | None = None, *, s
         raise ValueError(f"n = {n!r} is invalid: must be an integer >= 1")
     if not (isinstance(start, (int, np.integer)) and start >= 0):
         raise ValueError(f"start = {start!r} is invalid: must be an integer >= 0")
+    if start + n > 2 ** 32:
+        raise ValueError(f"start + n = {start + n} is invalid: scenario indices must be below "
+                         f"2**32")
     nominal = paper_robot() if nominal is None else nominal
-    key = _as_key(key)
-    dtype = jnp.result_type(float)
-    dist_a = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), dist)
-    nom_a = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), nominal)
-    idx = np.arange(start, start + n)
     parts = []
-    for lo in range(0, n, _SAMPLE_BLOCK):  # fixed block shape: one compilation for any n
-        blk = np.arange(start + lo, start + lo + _SAMPLE_BLOCK)
-        out = jax.tree_util.tree_map(np.asarray, _sample_batch(key, jnp.asarray(blk, jnp.uint32),
-                                                                dist_a, nom_a))
-        parts.append(jax.tree_util.tree_map(lambda a: a[:min(_SAMPLE_BLOCK, n - lo)], out))
+    with _x64():
+        key = _as_key(key)
+        dtype = jnp.float64
+        dist_a = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a, float), dtype), dist)
+        nom_a = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a, float), dtype),
+                                       nominal)
+        for lo in range(0, n, _SAMPLE_BLOCK):  # fixed block shape: one compilation for any n
+            blk = np.arange(start + lo, start + lo + _SAMPLE_BLOCK)
+            out = jax.tree_util.tree_map(np.asarray, _sample_batch(
+                key, jnp.asarray(blk, jnp.uint32), dist_a, nom_a))
+            parts.append(jax.tree_util.tree_map(lambda a: a[:min(_SAMPLE_BLOCK, n - lo)], out))
+            _interrupt.check("while sampling the scenarios")
+    idx = np.arange(start, start + n)
     robot, fault, reference, x0, (lam_hat0, v0) = jax.tree_util.tree_map(
         lambda *a: np.concatenate(a), *parts)
     return Scenarios(robot=robot, fault=fault, reference=reference, x0=PlantState(*x0), index=idx,

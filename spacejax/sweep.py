@@ -242,8 +242,16 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
     n_dev = len(devices)
     threads = default_threads(devices) if threads is None else check_threads(threads)
     n = len(scenarios)
+    if n == 0:
+        raise ValueError("scenarios is empty: a sweep needs at least one scenario")
+    if not devices:
+        raise ValueError("devices = [] is invalid: give at least one device (default: "
+                         "jax.local_devices())")
     chunk = min(int(chunk_size), n)
     n_chunks = n_blocks(n, chunk)
+    if store is not None and getattr(store, "block", None) not in (None, chunk):
+        raise ValueError(f"chunk_size = {chunk} differs from the store's block size "
+                         f"{store.block}")
 
     host = _cast_float(scenarios.numpy(), dtype)
     shared = (_cast_float(controller, dtype), _cast_float(nominal, dtype))
@@ -255,19 +263,29 @@ def run_sweep(scenarios: Scenarios, controller="smftc", *, t_final: float = 30.0
                                       lam_band=float(lam_band),
                                       bounds=tuple(float(b) for b in bounds))
     t_compiled = time.perf_counter()
-    start = store.done if store is not None else 0
-    outs = [store.read(k) for k in range(start)]
-    done = sum(len(o.status) for o in outs)
+    index = np.asarray(scenarios.index)
+    todo = store.missing(n_chunks) if store is not None else list(range(n_chunks))
+    outs = {k: store.read(k) for k in range(n_chunks) if k not in todo} if store else {}
+    for k in outs:  # a resumed block must hold this sweep's scenarios of that block
+        got = store.read_index(k)
+        want = index[k * chunk:(k + 1) * chunk]
+        if not np.array_equal(got, want):
+            from .store import DamagedChunks
+
+            raise DamagedChunks(store.dir, {k: f"holds other scenarios than block {k} "
+                                               f"({len(got)} rows, expected {len(want)})"})
+    done = sum(len(o.status) for o in outs.values())
     for k, real, out in iter_blocks(compiled, host, n, block=chunk, devices=devices,
-                                    shared=shared, start=start, threads=threads):
+                                    shared=shared, threads=threads, which=todo):
         if store is not None:
-            store.write(k, out)
-        outs.append(out)
+            store.write(k, out, index[k * chunk:k * chunk + real])
+        outs[k] = out
         done += real
         if bar:
             bar(done, n, time.perf_counter() - t_compiled)
         if should_stop is not None and done < n and should_stop():
             raise SweepInterrupted(done, n)
+    outs = [outs[k] for k in range(n_chunks)]
     metrics = Metrics(*[np.concatenate([o[i] for o in outs]) for i in range(len(Metrics._fields))])
     t_end = time.perf_counter()
     run_s = max(t_end - t_compiled, 1e-12)
@@ -383,18 +401,21 @@ class SweepResult:
         """Positions of the ``k`` worst scenarios, worst first: diverged ones (earliest
         ``t_fail`` first), then by ``key`` (worse joint) descending, NaN last; ties keep
         their order."""
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+            raise ValueError(f"k = {k!r} is invalid: must be an integer >= 0")
         v = self.scalar(key)
         rank = np.where(np.isnan(v), -np.inf, v)
         t_fail = np.asarray(self.metrics.t_fail, dtype=float)
         order = np.lexsort((np.arange(len(v)), -rank, t_fail, ~self.diverged))
-        return order[:max(0, int(k))]
+        return order[:int(k)]
 
     def summary(self) -> dict:
         """Success rate, counts by status and percentiles of the summary keys.
 
         Percentiles (p50, p90, p95, p99, mean, max) are over scenarios with status ok and a
-        finite value; ``n`` counts those and ``n_nonfinite`` the rest (diverged scenarios
-        have inf errors).
+        finite value; ``n`` counts those, ``n_diverged`` the diverged scenarios left out
+        (whatever their value) and ``n_nonfinite`` the scenarios with status ok whose value
+        is not finite (e.g. a NaN "not applicable").
         """
         ok = ~self.diverged
         succ = self.success
@@ -403,8 +424,7 @@ class SweepResult:
                "success_rate": float(succ.mean()) if len(self) else float("nan"),
                "status_counts": counts, "n_diverged": int(self.diverged.sum())}
         for k in SUMMARY_KEYS:
-            v = self.scalar(k)
-            out[k] = _stats(np.where(ok, v, np.inf))
+            out[k] = {**_stats(self.scalar(k)[ok]), "n_diverged": int((~ok).sum())}
         return out
 
 
@@ -427,7 +447,7 @@ def resimulate(scenarios: Scenarios, idx, controller, *, t_final=30.0, dt=1e-3, 
     idx = np.atleast_1d(np.asarray(idx))
     idx = idx.astype(np.int64) if idx.size == 0 else idx
     if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer) or (
-            idx.size and (idx.min() < -len(scenarios) or idx.max() >= len(scenarios))):
+            idx.size and (idx.min() < 0 or idx.max() >= len(scenarios))):
         raise ValueError(f"idx = {idx!r} is invalid: must be integer positions in "
                          f"[0, {len(scenarios)})")
     n_steps = n_steps_for(t_final, dt)

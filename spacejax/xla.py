@@ -82,6 +82,25 @@ def cpu_count() -> int:
         return os.cpu_count() or 1
 
 
+def total_memory() -> int | None:
+    """Memory this process may use [bytes]: physical memory, or a smaller cgroup limit
+    (None where neither can be read)."""
+    total = None
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - non-POSIX
+        pass
+    for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            with open(path) as fh:
+                text = fh.read().strip()
+        except OSError:
+            continue
+        if text.isdigit() and (total is None or int(text) < total):
+            total = int(text)
+    return total
+
+
 def _flags() -> list[str]:
     return os.environ.get("XLA_FLAGS", "").split()
 

@@ -220,7 +220,8 @@ def test_diverging_scenarios_are_flagged_and_do_not_poison_others(scenarios, res
     assert loose.summary()["n_success"] == 2
     np.testing.assert_array_equal(loose.success, [True, False, False, True])
     for k in sw.SUMMARY_KEYS:
-        assert s[k]["n"] == 2 and s[k]["n_nonfinite"] == 2
+        # the two diverged runs are counted as such, not as "non-finite" (issue 22)
+        assert s[k]["n"] == 2 and s[k]["n_diverged"] == 2 and s[k]["n_nonfinite"] == 0
         assert all(np.isfinite(s[k][f"p{p}"]) for p in (50, 90, 95, 99))
     assert s["rms_error_post"]["max"] == pytest.approx(r.scalar("rms_error_post")[[0, 3]].max())
     assert list(r.worst(2)) == [1, 2]  # diverged rank worst

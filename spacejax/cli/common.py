@@ -10,13 +10,18 @@ or ``ValueError`` for bad input, and returns its exit status; its ``__main__`` g
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import shutil
-import signal
 import sys
 
+from .. import _interrupt
+from .._interrupt import Interrupted
+from ..io import DirLock, LockedError
+
 __all__ = ["Parser", "UsageError", "error_line", "run_main", "check_out", "check_cpu_devices",
-           "remove_outputs", "StopFlag"]
+           "remove_outputs", "StopFlag", "Interrupted", "lock_out", "is_disk_full",
+           "check_resources"]
 
 
 class UsageError(ValueError):
@@ -37,24 +42,73 @@ def error_line(prog: str, exc) -> str:
 
 def run_main(prog: str, main, argv=None) -> int:
     """``main(argv)``'s exit status; a ValueError (UsageError included) escaping it becomes
-    one line on stderr and status 2, ``--help`` status 0."""
+    one line on stderr and status 2, ``--help`` status 0; Ctrl-C (at any phase: the flag of
+    spacejax/_interrupt.py, installed here if it is not yet) one line and status 130."""
+    _interrupt.install()
     try:
-        return main(argv)
+        status = main(argv)
     except ValueError as e:
         print(error_line(prog, e), file=sys.stderr)
         return 2
     except SystemExit as e:  # --help, --version
         return int(e.code or 0) if not isinstance(e.code, str) else 2
+    except Interrupted as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 130
+    if status == 0 and _interrupt.requested():  # Ctrl-C after the last poll point
+        print(f"{prog}: interrupted after its outputs were written (they are complete)",
+              file=sys.stderr)
+        return 130
+    return status
 
 
-def check_out(out: str, *, force: bool, resume: bool) -> None:
-    """Refuse an ``--out`` that cannot be used, before any work: not a directory, not empty
-    (without ``--force`` or ``--resume``), or not writable (created if missing)."""
+def lock_out(out: str, prog: str) -> DirLock:
+    """Take ``out``'s lock (``out/.spacejax.lock``, held until the process ends): a second
+    command writing into the same folder is refused at once, in one line naming the first
+    (its pid and command)."""
+    try:
+        return DirLock(out, prog).acquire()
+    except LockedError as e:
+        raise UsageError(f"--out {out}: {e}") from None
+
+
+def is_disk_full(e: BaseException) -> bool:
+    return isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+def check_resources(what: str, *, memory: float = 0.0, disk: float = 0.0, out: str = ".",
+                    hint: str = "") -> None:
+    """Refuse, before any work, a run whose estimated peak memory or disk use [bytes]
+    exceeds what this machine has (physical memory; free space under ``out``)."""
+    from ..xla import total_memory
+
+    def gb(x):
+        return f"{x / 1e9:.3g} GB"
+
+    mem = total_memory()
+    if memory and mem and memory > mem:
+        raise UsageError(f"{what} needs about {gb(memory)} of memory, this machine has "
+                         f"{gb(mem)}{hint}")
+    if disk:
+        probe = out
+        while probe and not os.path.exists(probe):
+            probe = os.path.dirname(probe)
+        free = shutil.disk_usage(probe or ".").free
+        if disk > free:
+            raise UsageError(f"{what} needs about {gb(disk)} of disk, {probe or '.'} has "
+                             f"{gb(free)} free{hint}")
+
+
+def check_out(out: str, *, force: bool, resume: bool, lock: str | None = None):
+    """Refuse an ``--out`` that cannot be used, before any work: not a directory, in use by
+    another run (with ``lock``, the command's name: its lock is taken and returned, see
+    :func:`lock_out`), not empty (without ``--force`` or ``--resume``), or not writable
+    (created if missing)."""
+    if not str(out).strip():
+        raise UsageError(f"--out {out!r} is invalid: must name a directory (use . for the "
+                         f"current one)")
     if os.path.exists(out) and not os.path.isdir(out):
         raise UsageError(f"--out {out}: exists and is not a directory")
-    if not resume and os.path.isdir(out) and os.listdir(out) and not force:
-        raise UsageError(f"--out {out}: directory exists and is not empty (use --force to "
-                         f"overwrite this command's outputs or --resume to continue)")
     try:
         os.makedirs(out, exist_ok=True)
         probe = os.path.join(out, f".write-test-{os.getpid()}")
@@ -63,6 +117,13 @@ def check_out(out: str, *, force: bool, resume: bool) -> None:
         os.remove(probe)
     except OSError as e:
         raise UsageError(f"--out {out}: cannot write there ({e.strerror})") from None
+    held = lock_out(out, lock) if lock else None
+    if not resume and not force and [f for f in os.listdir(out) if f != DirLock.NAME]:
+        if held is not None:
+            held.release()
+        raise UsageError(f"--out {out}: directory exists and is not empty (use --force to "
+                         f"overwrite this command's outputs or --resume to continue)")
+    return held
 
 
 def check_cpu_devices(n, cores: int) -> None:
@@ -93,25 +154,21 @@ def remove_outputs(out: str, names) -> list[str]:
 
 
 class StopFlag:
-    """Ctrl-C (SIGINT) sets a flag instead of raising inside JAX; long loops poll it
-    (``flag()``) between units of work and stop cleanly. A second Ctrl-C raises
-    KeyboardInterrupt as usual. Use as a context manager (restores the old handler)."""
-
-    def __init__(self):
-        self.set = False
+    """``flag()`` is True once Ctrl-C was pressed (spacejax/_interrupt.py: a flag instead
+    of an exception inside JAX); long loops poll it between units of work and stop cleanly.
+    A second Ctrl-C ends the process at once (exit 130). The context manager installs the
+    handler if it is not yet installed (it stays: a Ctrl-C is never a traceback)."""
 
     def __call__(self) -> bool:
-        return self.set
+        return _interrupt.requested()
 
-    def _handler(self, signum, frame):
-        if self.set:
-            raise KeyboardInterrupt
-        self.set = True
+    @property
+    def set(self) -> bool:
+        return _interrupt.requested()
 
     def __enter__(self):
-        self._old = signal.signal(signal.SIGINT, self._handler)
+        _interrupt.install()
         return self
 
     def __exit__(self, *exc):
-        signal.signal(signal.SIGINT, self._old)
         return False

@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import Parser, UsageError, error_line, run_main
+from .. import _interrupt
+from .common import Parser, UsageError, check_out, check_resources, error_line, run_main
 from ..controllers import DEFAULT_LAM_BOUNDS, DEFAULT_LAM_HAT0, DEFAULT_V0
 
 CASES = (
@@ -201,16 +202,20 @@ def _validate(args):
     try:
         n = n_steps_for(args.t_final, args.dt)
     except ValueError as exc:
-        raise ValueError(f"--t-final {args.t_final:g} is invalid: must be a whole multiple of "
-                         f"--dt {args.dt:g}") from exc
+        raise ValueError(str(exc).replace("t_final =", "--t-final").replace("dt =", "--dt")) \
+            from None
+    # six trajectories (3 controllers x 2 cases) of 17 floats per kept sample, with copies
+    samples = n // math.gcd(n, DECIMATE) + 1
+    check_resources(f"--t-final {args.t_final:g} --dt {args.dt:g}",
+                    memory=0.5e9 + 6 * samples * 17 * 8 * 3, disk=6 * samples * 17 * 8 / 4,
+                    out=args.out, hint=" (a shorter --t-final or a larger --dt)")
     return n
 
 
 def _check_out(out: Path, force: bool):
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {str(out)!r} exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise ValueError(f"output directory {str(out)!r} is not empty (use --force to overwrite)")
+    """--out: a usable, writable folder (never "" or a file), not in use by another run;
+    its lock is held until the process ends."""
+    return check_out(str(out), force=force, resume=False, lock=PROG)
 
 
 def _simulate_case(case, case_title, fault, lam_hat0, robot, gains, sim_kw, counter):
@@ -298,8 +303,8 @@ def main(argv=None) -> int:
         return int(exc.code or 0)
     try:
         n_steps = _validate(args)
+        lock = _check_out(args.out, args.force)  # noqa: F841 - held until the process ends
         out = Path(args.out)
-        _check_out(out, args.force)
     except ValueError as exc:
         return _err(exc)
 
@@ -351,6 +356,7 @@ def main(argv=None) -> int:
                                               sim_kw, counter)
             rows += case_rows
             trajs_by_case[case] = (fault, trajs)
+            _interrupt.check(f"after case {case}; nothing was written")
     except ValueError as exc:  # the library's argument checks
         return _err(exc)
 

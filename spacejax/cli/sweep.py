@@ -5,6 +5,7 @@ envelope to --out. See docs/sweeps.md."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import re
@@ -14,22 +15,24 @@ import warnings
 
 import numpy as np
 
-from .. import xla
-from ..io import gains_dict, load_gains, read_gains_document, write_json, write_npz
+from .. import _interrupt, xla
+from ..io import (gains_dict, load_gains, read_gains_document, resolve_gains, sha256_file,
+                  write_json, write_npz)
 from ..metrics import STATUS_NAMES, SUMMARY_KEYS, Metrics
 from ..rollout import n_steps_for
 from ..scenarios import ScenarioDistribution
 from ..sweep import CONTROLLERS, REPRODUCIBLE_XLA_FLAG, SweepResult, make_controller
 from ..store import MANIFEST
-from .common import (Parser, StopFlag, check_cpu_devices, check_out, error_line,
-                     remove_outputs, run_main)
+from .common import (Interrupted, Parser, check_cpu_devices, check_out, check_resources,
+                     error_line, is_disk_full, remove_outputs, run_main)
+from . import sweep_tools  # --require, --confidence, --shard; plan, rerun, merge (issue 24)
 
 PROG = "python -m spacejax.sweep"
 #: the folder of per-chunk results (spacejax.store) inside --out
 CHUNKS = "chunks"
 #: every file or folder this command may write in --out (what --force removes)
 OUTPUTS = ("scenarios.csv", "scenarios.npz", "summary.json", "histograms.png", "worst.png",
-           "worst_trajectories.npz", "envelope.png", "envelope.npz", CHUNKS)
+           "worst_trajectories.npz", "envelope.png", "envelope.npz", CHUNKS) + sweep_tools.OUTPUTS
 
 
 DIST_FLAGS = {"p_fail": "--p-fail", "p_joint1": "--p-joint1", "onset_min": "--onset-min",
@@ -52,7 +55,11 @@ def _parser():
                    help="write into a non-empty --out (removes this command's earlier outputs "
                         "there, and nothing else)")
     p.add_argument("--resume", action="store_true",
-                   help="continue the interrupted sweep in --out (same options)")
+                   help="continue the interrupted sweep in --out: its options are read from "
+                        "the folder (options given again must agree)")
+    p.add_argument("--redo-chunks", metavar="K,K,...", default=None,
+                   help="with --resume: remove these chunk files (e.g. damaged ones named by "
+                        "an earlier --resume) and compute only them again")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--chunk-size", type=int, default=256)
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
@@ -104,6 +111,7 @@ def _parser():
     g.add_argument("--v0", dest="v0_max", metavar="MAX", type=float, default=None,
                    help="sample SMFTC's initial v0 ~ U[-MAX, MAX] per joint and scenario "
                         "(default: the controller's (0.1, 0.1) for all)")
+    sweep_tools.add_arguments(p)
     return p
 
 
@@ -145,9 +153,11 @@ def _print_summary(res: SweepResult, worst, key, out=None):
     for k in SUMMARY_KEYS:
         st = s[k]
         if st["n"]:
+            excl = ", ".join(f"{c} {what}" for c, what in (
+                (st.get("n_diverged", 0), "diverged"), (st["n_nonfinite"], "non-finite")) if c)
             print(f"  {k:16s} p50 {st['p50']:.3g}  p90 {st['p90']:.3g}  p95 {st['p95']:.3g}  "
-                  f"p99 {st['p99']:.3g}  max {st['max']:.3g}  (n = {st['n']}, "
-                  f"{st['n_nonfinite']} non-finite excluded)", file=out)
+                  f"p99 {st['p99']:.3g}  max {st['max']:.3g}  (n = {st['n']}"
+                  + (f"; excluded: {excl}" if excl else "") + ")", file=out)
     print(f"  {t['scenarios_per_s']:.1f} scenarios/s, {t['scenario_steps_per_s']:.3g} "
           f"scenario-steps/s on {res.config['n_devices']} device(s) ({res.config['dtype']}); "
           f"compile {t['compile_s']:.1f} s, run {t['run_s']:.1f} s", file=out)
@@ -194,6 +204,7 @@ def _check_args(a):
     check_cpu_devices(a.cpu_devices, xla.cpu_count())
     if a.resume and a.force:
         raise ValueError("--resume and --force exclude each other")
+    a.redo = _redo_chunks(a)
     if a.fma_free and a.allow_fma:
         raise ValueError("--fma-free and --allow-fma exclude each other")
     if a.worst_key not in Metrics._fields:
@@ -221,8 +232,45 @@ def _check_args(a):
                          f"({CHUNKS}/{MANIFEST} is missing)")
     if a.compile_cache is not None:  # a JAX option (not an XLA flag): may be set now
         a.compile_cache = xla.use_compile_cache(a.compile_cache)
-    check_out(a.out, force=a.force, resume=a.resume)  # last: creates --out
+    sweep_tools.check_args(a)
+    _check_resources(a)
+    # creates --out; one writer per folder: its lock is held until the sweep ends
+    a.lock = check_out(a.out, force=a.force, resume=a.resume, lock=PROG)
     return dist, gains, controller
+
+
+#: estimated peak memory and disk per scenario [bytes] (scenarios, metrics, the CSV's and
+#: the NPZ's columns; measured about 1.6 KB and 1.9 KB at 10^5 scenarios, with headroom)
+_MEM_PER_SCENARIO, _DISK_PER_SCENARIO = 3_000, 2_500
+#: floats per trajectory sample of a re-simulated worst case (t, q, qd, tau, S, lam, lam_hat, e)
+_TRAJ_FLOATS = 17
+
+
+def _check_resources(a) -> None:
+    """Refuse a sweep this machine cannot hold, before anything is written."""
+    n_steps = n_steps_for(a.t_final, a.dt)
+    traj = min(a.worst, a.n) * (n_steps + 1) * _TRAJ_FLOATS * 8 * 2  # jax + numpy copies
+    memory = 0.5e9 + a.n * _MEM_PER_SCENARIO + traj
+    disk = a.n * _DISK_PER_SCENARIO + traj / 4
+    check_resources(f"--n {a.n} --t-final {a.t_final:g} --worst {a.worst}", memory=memory,
+                    disk=disk, out=a.out,
+                    hint=" (fewer scenarios per run: split it with --seed or --shard; a "
+                         "shorter --t-final; or --worst 0)")
+
+
+def _redo_chunks(a) -> list[int]:
+    if a.redo_chunks is None:
+        return []
+    if not a.resume:
+        raise ValueError("--redo-chunks applies only with --resume")
+    try:
+        ks = sorted({int(x) for x in a.redo_chunks.split(",") if x.strip()})
+    except ValueError:
+        ks = None
+    if not ks or ks[0] < 0:
+        raise ValueError(f"--redo-chunks {a.redo_chunks!r} is invalid: must be chunk numbers "
+                         f">= 0, e.g. 3 or 3,7")
+    return ks
 
 
 def _worst_cases(a, res, controller, worst):
@@ -233,12 +281,14 @@ def _worst_cases(a, res, controller, worst):
     worst_rows = res.to_rows(worst)
     n_steps = n_steps_for(a.t_final, a.dt)
     dec = max(d for d in range(1, 21) if n_steps % d == 0)
+    # every step (the figure shows the true peaks, e.g. max |tau| of the CSV); the npz keeps
+    # every dec-th sample
     trajs = resimulate(res.scenarios, worst, controller, t_final=a.t_final, dt=a.dt,
-                       decimate=dec, dtype=a.dtype)
-    npz, info = {}, []
+                       decimate=1, dtype=a.dtype)
+    npz, info = {"decimate": np.asarray(dec)}, []
     for rank, (i, r, tr) in enumerate(zip(worst, worst_rows, trajs)):
         for f in ("t", "q", "qd", "tau", "S", "lam", "lam_hat", "e"):
-            npz[f"{rank}_{f}"] = np.asarray(getattr(tr, f))
+            npz[f"{rank}_{f}"] = np.asarray(getattr(tr, f))[::dec]
         npz[f"{rank}_index"] = np.asarray(r["index"])
         same = all(np.array_equal(np.asarray(a), np.asarray(b)[int(i)], equal_nan=True)
                    for a, b in zip(tr.metrics, res.metrics))
@@ -272,21 +322,75 @@ def _envelope(a, gains):
 
 def main(argv=None) -> int:
     """CLI entry point; returns the exit status (2 for bad options, one line on stderr)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in sweep_tools.SUBCOMMANDS:  # plan, rerun, merge
+        return sweep_tools.subcommand(argv)
+    _interrupt.install()  # Ctrl-C is a flag from here on (spacejax/_interrupt.py)
     try:
-        a = _parser().parse_args(argv)
+        a = _parse(argv)
         dist, gains, controller = _check_args(a)
     except ValueError as e:  # UsageError included
         print(error_line(PROG, e), file=sys.stderr)
         return 2
     except SystemExit as e:  # --help
         return int(e.code or 0)
+    if _interrupt.requested():
+        print(f"{PROG}: interrupted during start-up; nothing was written", file=sys.stderr)
+        return 130
     # before JAX starts: one function per rollout loop; one host device with a thread per
     # core unless --cpu-devices (spacejax.blocks, compiled once); XLA's default
     # (FMA) code unless --fma-free: the blocks of spacejax.blocks give every scenario the
     # same bits in the sweep and in resimulate whatever the chunking and the devices
     notes = xla.configure(small_loops=True, reproducible=a.fma_free, wide_vectors=True,
                           cpu_devices=a.cpu_devices if (a.cpu_devices or 1) > 1 else None)
-    return _run(a, dist, gains, controller, notes)
+    try:
+        return _run(a, dist, gains, controller, notes)
+    except Interrupted as e:  # outside the block loop (sampling; after the sweep)
+        print(f"{PROG}: {e}" + ("" if getattr(a, "store", None) else
+                                "; no scenario was computed"), file=sys.stderr)
+        return 130
+    except OSError as e:
+        if not is_disk_full(e):
+            raise
+        store = getattr(a, "store", None)
+        kept = (f"{store.done} finished chunk(s) are kept in {a.out}/{CHUNKS}" if store
+                else "nothing was kept")
+        print(f"{PROG}: error: disk full writing {e.filename or a.out} ({e.strerror}): {kept}; "
+              f"free space, then continue with: {PROG} --out {a.out} --resume", file=sys.stderr)
+        return 1
+    finally:
+        if getattr(a, "store", None) is not None:
+            a.store.close()
+        if getattr(a, "lock", None) is not None:
+            a.lock.release()
+
+
+#: saved in --out/chunks at the start of a sweep: what --resume alone reads back
+OPTIONS_FILE = "options.json"
+#: options that are not the sweep's (never saved, never compared)
+_OWN_OPTIONS = ("out", "force", "resume", "redo_chunks", "quiet", "cpu_devices", "compile_cache")
+
+
+def _parse(argv):
+    """The options; with --resume, the interrupted sweep's saved options are the defaults
+    (so ``--out DIR --resume`` alone continues it; options given again override them, and
+    the manifest check refuses any that change a result)."""
+    p = _parser()
+    a = p.parse_args(argv)
+    if a.resume:
+        path = os.path.join(a.out, CHUNKS, OPTIONS_FILE)
+        try:
+            with open(path) as fh:
+                saved = json.load(fh)
+        except FileNotFoundError:
+            return a  # an older sweep: its options must be given again
+        except (OSError, ValueError) as e:
+            raise ValueError(f"--resume: {path} is unreadable ({e}): give the sweep's options "
+                             f"again") from None
+        known = {act.dest for act in p._actions}
+        p.set_defaults(**{k: v for k, v in saved.items() if k in known and k not in _OWN_OPTIONS})
+        a = p.parse_args(argv)
+    return a
 
 
 def _config(a, dist, controller, notes) -> dict:
@@ -299,7 +403,19 @@ def _config(a, dist, controller, notes) -> dict:
             "gains": gains_dict(controller.gains) if hasattr(controller, "gains") else None,
             "lam_bounds": (None if getattr(controller, "lam_bounds", None) is None
                            else [float(x) for x in np.ravel(controller.lam_bounds)]),
-            "distribution": dist.to_dict()}
+            "gains_file": _gains_file(a.gains), "distribution": dist.to_dict()}
+
+
+def _gains_file(name):
+    """Which gains file the sweep ran (as given, resolved path, SHA-256, and the goals the
+    file says it met), or None for the paper's gains."""
+    if name is None:
+        return None
+    path = resolve_gains(name)
+    doc = read_gains_document(name)
+    met = doc.get("goals_met") if isinstance(doc, dict) else None
+    return {"given": name, "path": os.path.abspath(path) if name != path else name,
+            "sha256": sha256_file(path), "goals_met": met}
 
 
 def _manifest(config: dict) -> dict:
@@ -315,45 +431,82 @@ def _run(a, dist, gains, controller, notes) -> int:
 
     from ..plots import figure_histograms, save_figure
     from ..scenarios import sample_scenarios
-    from ..store import ChunkStore, StoreError
+    from ..store import ChunkStore, DamagedChunks, StoreError
     from ..sweep import ShortSweepWarning, SweepInterrupted, run_sweep
 
-    jax.config.update("jax_enable_x64", True)  # sample in float64; the rollout uses --dtype
-    if float(dist.onset_max) >= a.t_final:
-        print(f"{PROG}: note: fault onsets up to {float(dist.onset_max):g} s reach past "
-              f"--t-final {a.t_final:g} s; those faults never start", file=sys.stderr)
+    jax.config.update("jax_enable_x64", True)  # float64 for the host-side casts; the rollout uses --dtype
     out = a.out
     if a.force:
         remove_outputs(out, OUTPUTS)
     t0 = time.perf_counter()
-    scenarios = sample_scenarios(a.seed, a.n, dist)
+    scenarios = sweep_tools.sample(a, dist)  # all, or the --shard's slice
     config = _config(a, dist, controller, notes)
+    chunks = os.path.join(out, CHUNKS)
+    for k in a.redo:  # --resume --redo-chunks: only these are computed again
+        path = os.path.join(chunks, f"chunk_{k:06d}.npz")
+        if os.path.lexists(path):
+            os.remove(path)
     try:
-        store = ChunkStore(os.path.join(out, CHUNKS), _manifest(config), resume=a.resume)
+        store = a.store = ChunkStore(chunks, sweep_tools.manifest(a, _manifest(config)), resume=a.resume,
+                                     index=scenarios.index, block=min(a.chunk_size, a.n))
+    except DamagedChunks as e:
+        ks = ",".join(str(k) for k in e.blocks)
+        print(error_line(PROG, e).replace("remove them and resume; only they are computed "
+                                          "again", "")
+              + f"recompute only them with: {PROG} --out {out} --resume --redo-chunks {ks}",
+              file=sys.stderr)
+        return 2
     except StoreError as e:
         print(error_line(PROG, e), file=sys.stderr)
         return 2
+    if not a.resume:  # what --resume alone reads back
+        write_json(os.path.join(chunks, OPTIONS_FILE),
+                   {k: v for k, v in vars(a).items()
+                    if k not in _OWN_OPTIONS and k not in ("redo", "lock", "store")})
     resumed = store.done
+    if float(dist.onset_max) >= a.t_final:
+        print(f"{PROG}: note: fault onsets up to {float(dist.onset_max):g} s reach past "
+              f"--t-final {a.t_final:g} s; those faults never start", file=sys.stderr)
+    if a.t_final <= 5.0:
+        print(f"{PROG}: note: --t-final {a.t_final:g} s is not longer than the 5 s window of "
+              f"the 'last' metrics (rms_error_last, lam_error_last, success): they cover the "
+              f"whole run, transient included", file=sys.stderr)
+    gf = _gains_file(a.gains)
+    if gf is not None and gf["goals_met"] is False:
+        print(f"{PROG}: warning: gains file {a.gains} says its tuning did not meet its goals "
+              f"(goals_met false)", file=sys.stderr)
     try:
-        with StopFlag() as stop, warnings.catch_warnings():
+        with warnings.catch_warnings():
             warnings.simplefilter("ignore", ShortSweepWarning)  # the note above says it
+            _interrupt.check("while sampling the scenarios")
             res = run_sweep(scenarios, controller, t_final=a.t_final, dt=a.dt,
                             chunk_size=a.chunk_size, progress=not a.quiet, dtype=a.dtype,
-                            store=store, should_stop=stop)
-    except SweepInterrupted as e:
+                            store=store, should_stop=_interrupt.requested)
+    except (SweepInterrupted, Interrupted) as e:
+        n_done = sum(len(store.read_index(k)) for k in store.have)
+        e = SweepInterrupted(n_done, a.n) if isinstance(e, Interrupted) else e
         write_json(os.path.join(out, "summary.json"),
                    {"partial": True, "done": e.done, "n": e.n, "chunks_done": store.done,
                     "config": config, "outputs": [os.path.relpath(f, out) for f in store.files()],
                     "timing": {"wall_s": time.perf_counter() - t0}})
-        print(("" if a.quiet else "\n") + f"{PROG}: interrupted: {e.done} of {e.n} scenarios done and kept in "
-              f"{out}/{CHUNKS}; continue with --resume", file=sys.stderr)
+        print(("" if a.quiet else "\n") + f"{PROG}: interrupted: {e.done} of {e.n} scenarios "
+              f"done and kept in {out}/{CHUNKS}; continue with: {PROG} --out {out} --resume",
+              file=sys.stderr)
         return 130
     t_swept = time.perf_counter()
-    res.write_csv(os.path.join(out, "scenarios.csv"))
-    write_npz(os.path.join(out, "scenarios.npz"), res.columns(), compressed=False)
+    _interrupt.check(f"after the sweep (its {a.n} scenarios are in {out}/{CHUNKS}; --resume "
+                     f"writes the tables)")
+    if a.shard_spec is not None:  # a shard: its table; 'merge' writes the sweep's outputs
+        return sweep_tools.finish_shard(a, res, config, t0, store)
+    if not a.no_csv:
+        res.write_csv(os.path.join(out, "scenarios.csv"))
+    if not a.no_npz:
+        write_npz(os.path.join(out, "scenarios.npz"), res.columns(), compressed=False)
     t_written = time.perf_counter()
+    signoff = sweep_tools.write_signoff(out, res, config, a.requirements, a.confidence)
     figures = {"histograms": "histograms.png"}
     save_figure(figure_histograms(res), os.path.join(out, "histograms.png"))
+    _interrupt.check(f"after writing scenarios.csv (--resume writes the rest)")
     worst = res.worst(a.worst, a.worst_key)
     worst_info = []
     if len(worst):
@@ -369,6 +522,7 @@ def _run(a, dist, gains, controller, notes) -> int:
     outputs = ["scenarios.csv", "scenarios.npz", "summary.json", *figures.values()] + \
         (["worst_trajectories.npz"] if len(worst) else []) + (["envelope.npz"] if grid else []) + \
         [os.path.relpath(f, out) for f in store.files()]
+    outputs = sweep_tools.outputs(a, outputs, signoff)
     summary = {"partial": False, "config": config, "summary": res.summary(),
                "resumed_chunks": resumed, "outputs": outputs,
                "timing": {**res.timing, "wall_s": time.perf_counter() - t0,
@@ -376,10 +530,11 @@ def _run(a, dist, gains, controller, notes) -> int:
                "worst": {"key": a.worst_key, "cases": worst_info}, "figures": figures}
     if grid is not None:
         summary["envelope"] = grid
+    summary["signoff"] = signoff["signoff"]
     write_json(os.path.join(out, "summary.json"), summary)
     _print_summary(res, worst, a.worst_key)
-    print(f"wrote {out}/scenarios.csv, scenarios.npz, summary.json, " + ", ".join(figures.values())
-          + (", worst_trajectories.npz" if len(worst) else "") + (", envelope.npz" if grid else ""))
+    sweep_tools.print_lines(signoff)
+    print(f"wrote {out}/" + ", ".join(f for f in outputs if not f.startswith(CHUNKS)))
     return 0
 
 

@@ -15,7 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import safe_sqrt_abs, smooth_sign
-from .._pytree import check_field, float_leaf, positive_finite, pytree_dataclass, repr_with_units
+from .._pytree import (check_field, float_leaf, is_concrete, positive_finite, pytree_dataclass,
+                       repr_with_units)
 from ..dynamics import inertia_coefficients, joint_trig
 from ..joint import dbar_hbar_entries, inv_sym2
 from .base import ControlInfo, Observation, RefSample
@@ -154,6 +155,12 @@ def smftc(gains: SMFTCGains | None = None, *, v0=DEFAULT_V0, lam_hat0=DEFAULT_LA
         check_field("smftc", "lam_bounds", lo, "lo > 0 and finite", lambda a: np.isfinite(a) & (a > 0))
         if all(not hasattr(x, "aval") for x in (lo, hi)) and not (np.isfinite(hi) and hi > lo):
             raise ValueError(f"lam_bounds = {tuple(lam_bounds)!r} is invalid: must have lo < hi, both finite")
+        if all(is_concrete(x) for x in (lo, hi, lam_hat0)):
+            lh = np.asarray(lam_hat0, float)
+            if np.any((lh < float(lo)) | (lh > float(hi))):
+                raise ValueError(f"smftc.lam_hat0 = {tuple(lh.tolist())!r} is invalid: must be "
+                                 f"inside lam_bounds [{float(lo):g}, {float(hi):g}] (the "
+                                 f"projection of eq. (20) keeps lam_hat there)")
         lam_bounds = float_leaf(lam_bounds)
     return SMFTC(gains=gains, v0=float_leaf(v0), lam_hat0=float_leaf(lam_hat0),
                  lam_bounds=lam_bounds, sign_width=float_leaf(sign_width), sign=sign)
