@@ -302,6 +302,19 @@ def test_markdown_links_resolve():
     assert not broken, "\n".join(broken)
 
 
+def test_readme_is_short_and_opens_with_the_two_commands():
+    text = (ROOT / "README.md").read_text()
+    assert len(text.splitlines()) <= 120, "README.md: at most 120 lines (details go to docs/)"
+    info, first, _ = code_blocks(ROOT / "README.md")[0]
+    assert info == ["bash"]
+    assert "pip install -e . && .venv/bin/python -m spacejax.paper --out out/paper" in first
+    assert "pip install -e '.[test]' && .venv/bin/python -m pytest -q\n" in first
+    for guide in ("docs/README.md", "docs/sweeps.md", "docs/tuning.md",
+                  "docs/paper_reproduction.md", "examples/quickstart.ipynb"):
+        assert f"]({guide}" in text, guide
+    assert "## Speed" not in text, "the speed history lives in docs/performance.md"
+
+
 def test_docs_are_guides_and_results_are_indexed():
     """docs/ holds guides (one line each in docs/README.md); generated reports live in
     benchmarks/results/, each listed in its README.md with the documents citing it."""
