@@ -232,11 +232,12 @@ def _hand_smftc(gains, v, lam_hat, sign, width, bounds, dt):
 
 
 @pytest.mark.parametrize("sign", ["hard", "tanh", "sat"])
-@pytest.mark.parametrize("bounds", [None, (0.1, 2.0), (0.55, 0.8)],
+@pytest.mark.parametrize("bounds, lam_hat", [(None, (0.7, 0.9)), ((0.1, 2.0), (0.7, 0.9)),
+                                             ((0.79, 0.81), (0.8, 0.8))],
                          ids=["literal", "projected", "clipped"])
-def test_smftc_step_matches_hand_computation(sign, bounds):
+def test_smftc_step_matches_hand_computation(sign, bounds, lam_hat):
     gains = sj.SMFTCGains(k11=0.15, k12=0.8, k21=0.1, k22=0.2, alpha=4.5, Gamma=0.1, eps=3.0)
-    v, lam_hat, width, dt = np.array([0.05, -0.02]), np.array([0.7, 0.9]), 0.5, 1e-2
+    v, lam_hat, width, dt = np.array([0.05, -0.02]), np.array(lam_hat), 0.5, 1e-2
     c = sj.smftc(gains, v0=tuple(v), lam_hat0=tuple(lam_hat), sign=sign, sign_width=width,
                  lam_bounds=bounds)
     state = c.init(jnp.float64)
@@ -250,8 +251,11 @@ def test_smftc_step_matches_hand_computation(sign, bounds):
     np.testing.assert_allclose(np.asarray(new.v), v_h, rtol=1e-12)
     np.testing.assert_allclose(np.asarray(new.lam_hat), lam_h, rtol=1e-11)
     assert isinstance(new, SMFTCState)
-    if bounds == (0.55, 0.8):
-        assert np.any(lam_h == 0.55) or np.any(lam_h == 0.8)  # the clip is exercised
+    if bounds == (0.79, 0.81):
+        # both ends of the projection act: joint 1's estimate rises past the upper bound and
+        # joint 2's falls below the lower one (unclipped 0.814-0.829 and 0.767-0.778)
+        assert lam_h[0] == 0.81 and lam_h[1] == 0.79
+        np.testing.assert_array_equal(np.asarray(new.lam_hat), [0.81, 0.79])
 
 
 def test_smftc_step_handles_s_zero():

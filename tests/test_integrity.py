@@ -374,3 +374,60 @@ def test_benchmarks_refuse_more_devices_than_cores():
                         "unused"], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert "--devices 99" in r.stderr
+
+
+# -- the sampler: every field against its distribution, and independent ----------------------
+
+def test_every_sampled_field_has_its_distribution_and_the_fields_are_independent():
+    """Two fields drawn from one random key (the same uniforms) would be perfectly rank
+    correlated; a field drawn on the wrong range fails its Kolmogorov-Smirnov test."""
+    from scipy import stats
+
+    d = sj.ScenarioDistribution(p_fail=(0.0, 0.0, 1.0), p_ramp=0.5, dq0_max=0.1, dqd0_max=0.05,
+                                m_rel=(0.1, 0.2, 0.3), J_rel=(0.15, 0.25, 0.35),
+                                lam_hat0_min=0.5, lam_hat0_max=1.5, v0_max=0.2)
+    n = 3000
+    sc = sj.sample_scenarios(11, n, d).numpy()
+    nom = sj.paper_robot()
+    f = sc.fault
+    ramp = np.asarray(f.ramp)
+    amp = np.asarray(sc.reference.amplitude)
+    q0 = np.asarray(sc.x0.q)
+    unit = {}  # each field mapped to what should be U[0, 1]
+    for j in range(2):
+        unit[f"lam_{j}"] = (f.lam[:, j] - d.lam_min) / (d.lam_max - d.lam_min)
+        unit[f"onset_{j}"] = (f.t_fault[:, j] - d.onset_min) / (d.onset_max - d.onset_min)
+        unit[f"amp_{j}"] = (amp[:, j] - d.amp_min) / (d.amp_max - d.amp_min)
+        unit[f"omega_{j}"] = ((sc.reference.omega[:, j] - d.omega_min)
+                              / (d.omega_max - d.omega_min))
+        q_d0 = amp[:, j] * np.sin([0.0, 0.5 * np.pi][j])
+        unit[f"dq0_{j}"] = (q0[:, j + 1] - q_d0 + d.dq0_max) / (2 * d.dq0_max)
+        unit[f"dqd0_{j}"] = (sc.x0.qd[:, j + 1] + d.dqd0_max) / (2 * d.dqd0_max)
+        unit[f"lam_hat0_{j}"] = (sc.lam_hat0[:, j] - 0.5) / 1.0
+        unit[f"v0_{j}"] = (sc.v0[:, j] + 0.2) / 0.4
+    for i, (m, J) in enumerate(zip(("m0", "m1", "m2"), ("J0", "J1", "J2"))):
+        unit[m] = ((getattr(sc.robot, m) / getattr(nom, m) - 1) + d.m_rel[i]) / (2 * d.m_rel[i])
+        unit[J] = ((getattr(sc.robot, J) / getattr(nom, J) - 1) + d.J_rel[i]) / (2 * d.J_rel[i])
+    for name, u in unit.items():
+        assert stats.kstest(np.asarray(u, float), "uniform").pvalue > 1e-3, name
+    # the ramps: a Bernoulli(p_ramp) and, where on, U[ramp_min, ramp_max]
+    for j in range(2):
+        on = ramp[:, j] > 0
+        assert stats.binomtest(int(on.sum()), n, d.p_ramp).pvalue > 1e-3
+        r = (ramp[on, j] - d.ramp_min) / (d.ramp_max - d.ramp_min)
+        assert stats.kstest(r, "uniform").pvalue > 1e-3
+        unit[f"ramp_on_{j}"] = on.astype(float)
+    names = list(unit)
+    rho = stats.spearmanr(np.column_stack([np.asarray(unit[k], float) for k in names])).statistic
+    off = np.abs(rho - np.eye(len(names)))
+    worst = np.unravel_index(np.argmax(off), off.shape)
+    assert off.max() < 0.1, (names[worst[0]], names[worst[1]], off.max())
+
+    # how many joints fail, and which one fails alone: the categorical draws
+    dd = sj.ScenarioDistribution(p_fail=(0.2, 0.3, 0.5), p_joint1=0.7)
+    s2 = sj.sample_scenarios(12, n, dd).numpy()
+    failing = np.asarray(s2.fault.lam) < 1
+    counts = np.bincount(failing.sum(axis=1), minlength=3)
+    assert stats.chisquare(counts, np.array(dd.p_fail) * n).pvalue > 1e-3
+    one = failing.sum(axis=1) == 1
+    assert stats.binomtest(int(failing[one, 0].sum()), int(one.sum()), 0.7).pvalue > 1e-3

@@ -24,6 +24,10 @@ See docs/tuning.md.
 
 import importlib
 
+# under ``python -m tuning.X``: Ctrl-C is a flag from here on, before JAX is imported
+# (spacejax/_interrupt.py)
+import spacejax._interrupt  # noqa: F401
+
 _EXPORTS = {
     "TuneConfig": "config", "quick_config": "config",
     "Tuner": "tuner",
