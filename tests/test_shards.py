@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from spacejax import sweep as sw
+from spacejax.cli import sweep as sw  # main(argv): the command line
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ["--n", "64", "--t-final", "6", "--chunk-size", "16", "--worst", "0", "--quiet",
@@ -61,6 +61,19 @@ def test_shards_merged_equal_one_run(shards, capsys):
     assert rc == 0, cap.err
     assert "merged 3 shards: 64 scenarios" in cap.out
     _same_sweep(shards / "whole", out)
+
+
+def test_a_shard_smaller_than_the_chunk_size_has_the_whole_runs_rows(shards, tmp_path):
+    from spacejax.table import read_table
+
+    out = tmp_path / "big_chunks"
+    argv = [a if a != "16" else "256" for a in BASE]  # --chunk-size 256 > the shard's 21 rows
+    assert sw.main(argv + ["--out", str(out), "--shard", "1/3"]) == 0
+    cols, meta = read_table(out / "scenarios.parquet")
+    whole, wmeta = read_table(shards / "whole" / "scenarios.parquet")
+    assert meta["sweep"] == wmeta["sweep"] and meta["shard"]["start"] == 21
+    for k, v in cols.items():
+        assert v.dtype == whole[k].dtype and v.tobytes() == whole[k][21:42].tobytes(), k
 
 
 def test_merge_refuses_missing_duplicated_foreign_and_corrupt_shards(shards, tmp_path, capsys):
