@@ -251,5 +251,5 @@ def figure_drivers(cols: dict, drivers: dict, requirement, margin, passed_all,
     fig.suptitle(f"failure drivers: margin of {requirement.text} (> 0 passes); red: fails "
                  f"any requirement ({drivers['n_fail']} of {drivers['n']}); rho: with failing",
                  fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.3 / (2.6 * nrow)))
     return fig
