@@ -271,3 +271,35 @@ def test_planted_low_lam_on_joint_2_is_named_first(tmp_path, capsys):
     assert d["inputs"]["lam_2"]["rho_failed"] < 0  # lower lam, more failures
     assert "strongest driver" in cap.out and "is lam_2" in cap.out
     assert (out / "drivers.png").stat().st_size > 0
+
+
+def test_every_recorded_dispersion_reaches_the_simulation(swept):
+    """Basilisk's issue 1164 (dispersions generated but never applied): rebuilt from the
+    table, changing any dispersed input column of one scenario changes its metrics."""
+    from spacejax import sweep as lib
+    from spacejax.table import read_table, scenarios_from_columns
+
+    out, _ = swept
+    cols, meta = read_table(out / "scenarios.parquet")
+    applied = [k for k in ("lam_1", "lam_2", "t_fault_1", "t_fault_2", "ramp_1", "ramp_2",
+                           "amplitude_1", "amplitude_2", "omega_1", "omega_2", "q0_1", "q0_2",
+                           "qd0_1", "qd0_2", "m0", "m1", "m2", "J0", "J1", "J2")
+               if np.ptp(cols[k]) > 0]
+    assert {"lam_2", "t_fault_1", "ramp_2", "omega_1", "q0_2", "m2", "J2"} <= set(applied)
+    row = int(np.flatnonzero(cols["n_fail"] == 2)[0])  # both joints faulty: onsets matter
+    change = {"lam": lambda v: 0.5 * v, "t_fault": lambda v: v + 0.5, "ramp": lambda v: v + 1.0,
+              "amplitude": lambda v: 1.2 * v, "omega": lambda v: 1.2 * v, "q0": lambda v: v + 0.02}
+    batch = {k: np.repeat(np.asarray(v)[[row]], len(applied) + 1) for k, v in cols.items()}
+    for lane, k in enumerate(applied, 1):
+        f = change.get(k.rsplit("_", 1)[0], lambda v: 1.1 * v)
+        batch[k][lane] = f(batch[k][lane])
+    s = meta["sweep"]
+    ctrl = lib.make_controller(s["controller"], None, lam_bounds=tuple(s["lam_bounds"]))
+    trajs = lib.resimulate(scenarios_from_columns(batch), np.arange(len(applied) + 1), ctrl,
+                           t_final=s["t_final"], dt=s["dt"], dtype=s["dtype"], decimate=100)
+    base = trajs[0].metrics
+    assert np.array_equal(np.asarray(base.max_tau), [cols["max_tau_1"][row], cols["max_tau_2"][row]])
+    same = [k for k, tr in zip(applied, trajs[1:])
+            if all(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
+                   for a, b in zip(tr.metrics, base))]
+    assert not same, f"changing {same} changed nothing"
