@@ -33,7 +33,7 @@ import numpy as np
 from .metrics import STATUS_NAMES, SUCCESS_TOL
 
 __all__ = ["METRICS", "Requirement", "parse_requirement", "parse_requirements", "evaluate",
-           "default_requirements", "metric_values", "OPERATORS"]
+           "default_requirements", "metric_values", "margin_of_metrics", "OPERATORS"]
 
 #: name -> (Metrics field, unit, description); per-joint fields are read from the sweep
 #: columns ``field_1``, ``field_2`` (the worse joint: the larger, NaN only where both are)
@@ -207,3 +207,23 @@ def evaluate(req: Requirement, table) -> tuple[np.ndarray, np.ndarray]:
         passed = (margin > 0) if strict else (margin >= 0)
     na = np.isnan(v)
     return passed | na, np.where(na, np.nan, margin)
+
+
+def margin_of_metrics(req: Requirement, metrics, xp=None):
+    """The margin of ``req`` from a :class:`~spacejax.Metrics` (one run, or batched with a
+    leading axis), in numpy or, with ``xp=jax.numpy`` (the default for JAX arrays), traceable
+    and differentiable where the metric is (e.g. for a design-point search: the limit state
+    g = margin, failure where g < 0). Equals :func:`evaluate`'s margin on the sweep's
+    columns; a NaN metric gives NaN, a ``status`` requirement +1 / -1."""
+    v = getattr(metrics, req.field)
+    if xp is None:
+        if isinstance(v, (np.ndarray, np.generic, float, int)):
+            xp = np
+        else:
+            import jax.numpy as xp
+    if req.field in PER_JOINT:
+        v = v[..., req.joint - 1] if req.joint is not None else xp.fmax(v[..., 0], v[..., 1])
+    if req.metric == "status":
+        eq = v == req.threshold
+        return xp.where(eq if req.op == "==" else ~eq, 1.0, -1.0)
+    return (req.threshold - v) if req.op in ("<=", "<") else (v - req.threshold)
