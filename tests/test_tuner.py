@@ -39,6 +39,7 @@ class ToyContext:
     score = search.Context.score
     stats = search.Context.stats
     rescore = search.Context.rescore
+    component_ratios = search.Context.component_ratios
 
     def __init__(self, a, n=8, population=8):
         self.a = np.asarray(a, float)
@@ -48,6 +49,16 @@ class ToyContext:
         self.ref = [statistics(self._terms(np.zeros(N_THETA)), self.goals)]
         self.ref_all = self.ref[0]
         self.theta0 = np.zeros(N_THETA)
+        # the pooled objective; the finalists are re-scored on the one "training part"
+        self.objective, self.group_min, self.masks = "mean", 1, [{}]
+        self.ref_terms = [self._terms(np.zeros(N_THETA))]
+        self.select_parts, self.select_ref = [None], self.ref_all
+        self.select_ref_terms, self.select_masks = self.ref_terms[0], {}
+        self.comp = [np.zeros(n, int)]  # one mixture component: the pooled constraints
+        self.select_comp = self.comp[0]
+
+    def _eval(self, thetas, batch):
+        return np.stack([self._terms(t) for t in np.atleast_2d(thetas)])
 
     def _terms(self, th):
         t = np.zeros((self.n, len(TERMS)))
@@ -311,3 +322,104 @@ def test_differentiating_a_hard_sign_controller_warns_and_names_the_alternatives
         jax.grad(loss)(0.15, "tanh")
         jax.grad(loss)(0.15, "ste")
     assert not [x for x in w if issubclass(x.category, sj.HardSignGradientWarning)]
+
+
+# --------------------------------------------------------------------------- every method: run, Ctrl-C, resume
+
+#: per method: extra flags (budgets that give the search a few seconds, so that a Ctrl-C
+#: sent after a checkpoint lands mid-search) and the rollouts a checkpoint must have spent
+#: before the Ctrl-C (hybrid: past its switch to the gradient part, so that the Adam state
+#: goes through the checkpoint)
+_METHOD_RUNS = {
+    "cmaes": (["--budget", "16000"], 0),
+    "random": (["--budget", "16000"], 0),
+    "gradient": (["--budget", "2000"], 0),
+    "hybrid": (["--budget", "2400", "--split", "0.2"], 480),
+}
+
+
+@pytest.fixture(scope="module")
+def compile_cache(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("compile-cache"))
+
+
+def _checkpoint_spent(out) -> float:
+    import pickle
+
+    try:
+        with open(os.path.join(out, "state.pkl"), "rb") as fh:
+            return float(pickle.load(fh)["spent"])
+    except (OSError, EOFError, pickle.UnpicklingError, KeyError):
+        return -1.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", search.METHODS)
+def test_every_method_through_the_cli_run_ctrl_c_and_resume_to_the_same_result(
+        tmp_path, method, compile_cache):
+    import signal
+    import time
+
+    extra, past = _METHOD_RUNS[method]
+    args = CLI[:3] + ["--quick", "--delta", "0.05,0.08", "--holdout", "0", "--method", method,
+                      "--compile-cache", compile_cache] + extra
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    r = subprocess.run(args + ["--quiet", "--out", str(full)], capture_output=True, text=True,
+                       cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]  # gradient/hybrid: no pickling error any more
+    want = json.loads((full / "tuned_gains.json").read_text())
+
+    p = subprocess.Popen(args + ["--quiet", "--out", str(cut)], cwd=ROOT, text=True,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    t0 = time.time()
+    while _checkpoint_spent(cut) <= past and p.poll() is None and time.time() - t0 < 300:
+        time.sleep(0.02)
+    assert p.poll() is None, "the run ended before it could be interrupted"
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 130, err[-3000:]
+    assert len(err.strip().splitlines()) == 1 and "--resume" in err, err
+    assert not (cut / "tuned_gains.json").exists()
+
+    r = subprocess.run(CLI[:3] + ["--out", str(cut), "--resume", "--compile-cache", compile_cache],
+                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    at = [ln for ln in r.stderr.splitlines() if ln.startswith("resuming at ")]
+    assert at, r.stderr[-2000:]
+    spent, budget = (float(x) for x in at[0].split()[2].split("/"))
+    assert past < spent < budget  # it really stopped mid-search
+    got = json.loads((cut / "tuned_gains.json").read_text())
+    assert got["theta"] == want["theta"]
+    assert got["training"]["ratios"] == want["training"]["ratios"]
+    assert got["training"]["spent_rollouts"] == want["training"]["spent_rollouts"]
+
+
+# --------------------------------------------------------------------------- tail statistic
+
+#: the tail sizes at the sample sizes in use, by hand: ceil(0.02 n), at least 3 (quick
+#: minibatch 16 and training set 32, gradcheck 64, minibatch 128, an odd 150 where 0.02 n
+#: is an integer only up to rounding, training / validation set 512, held-out 1000)
+_TAIL = {16: 3, 32: 3, 64: 3, 128: 3, 150: 3, 256: 6, 512: 11, 1000: 20, 1024: 21}
+
+
+@pytest.mark.parametrize("n", sorted(_TAIL))
+def test_tail_statistic_at_the_sizes_in_use(n):
+    from tuning.problem import tail_count, tail_mean
+
+    g = Goals()
+    assert g.tau_tail == 0.02
+    k = _TAIL[n]
+    assert tail_count(n, g.tau_tail) == k
+    x = np.random.default_rng(n).permutation(n).astype(float)  # values 0 .. n-1, shuffled
+    assert tail_mean(x, g.tau_tail) == pytest.approx(n - (k + 1) / 2, rel=0, abs=1e-12)
+    # the statistic the constraint uses, and the rows its gradient averages
+    terms = np.zeros((n, len(TERMS)))
+    terms[:, I["max_tau"]] = x
+    terms[:, I["itae"]] = 1.0
+    assert statistics(terms, g)["tau_tail"] == tail_mean(x, g.tau_tail)
+    jac = np.zeros((n, len(TERMS), N_THETA))
+    jac[:, I["max_tau"], 0] = x  # d tau / d theta_0 = tau: the mean over the tail rows is the tail mean
+    ref = dict(statistics(terms, g), lam=1.0, chattering=1.0)
+    grads = search.batch_gradients(terms, jac, ref, g)
+    lim = g.limits()["tau"]
+    assert grads["tau"][1][0] == pytest.approx((n - (k + 1) / 2) / ref["tau_tail"] / lim, rel=1e-12)

@@ -19,7 +19,7 @@ PROG = "python -m tuning.optimize"
 CONFIG_FILE = "config.json"
 HISTORY_FILE = "history.json"
 #: options that may differ from the checkpointed run when resuming
-_RESUME_FREE = {"holdout", "quiet", "cpu_devices"}
+_RESUME_FREE = {"holdout", "robustness", "quiet", "cpu_devices"}
 
 _DIST_FLAGS = [("--p-joint1", "p_joint1"), ("--onset-min", "onset_min"),
                ("--onset-max", "onset_max"), ("--lam-min", "lam_min"), ("--lam-max", "lam_max"),
@@ -33,7 +33,8 @@ _GOAL_FLAGS = [("--goal-itae", "itae"), ("--min-success", "success"), ("--max-ta
                ("--success-margin", "success_margin")]
 _CONFIG_FLAGS = ("method", "budget", "population", "minibatch", "train_set", "sigma0", "lr",
                  "mu", "split", "t_final", "dt", "dtype", "seed", "holdout", "holdout_seed",
-                 "delta_scenarios", "v0_max")
+                 "delta_scenarios", "v0_max", "objective", "group_min", "mixture", "select_set",
+                 "member_margin", "robustness")
 
 
 def parser():
@@ -85,6 +86,26 @@ def parser():
       help="keep compiled programs in DIR (JAX's persistent cache): a later run with the "
            "same settings skips most compilation; the result does not depend on it")
     a("--quiet", action="store_true", help="no progress line")
+    from .search import OBJECTIVES
+
+    r = p.add_argument_group("robustness (tuning.robustness; docs/tuning.md)")
+    r.add_argument("--objective", choices=OBJECTIVES, default=None,
+                   help=f"what the search minimises: the pooled mean ITAE ratio, the worst "
+                        f"scenario group's, or the mean of the worse half (default {d.objective})")
+    r.add_argument("--group-min", type=int, default=None,
+                   help=f"smallest scenario group the objective counts (default {d.group_min})")
+    r.add_argument("--mixture", type=float, default=None,
+                   help=f"share of every training minibatch from the shifted family "
+                        f"(default {d.mixture:g}; 0: the training distribution alone)")
+    r.add_argument("--select-set", type=int, default=None,
+                   help=f"validation-mixture scenarios the finalists are re-scored on "
+                        f"(default {d.select_set}; 0: the training set)")
+    r.add_argument("--member-margin", type=float, default=None,
+                   help=f"with --mixture: margin of the ratio constraints on each shifted member "
+                        f"(default {d.member_margin:g}: the goals themselves)")
+    r.add_argument("--robustness", type=int, default=None,
+                   help=f"scenarios per shifted distribution in the report (default "
+                        f"{d.robustness}; >= 1)")
     g = p.add_argument_group("goals (ratios to the paper's gains on the same scenarios)")
     gd = d.goals
     for flag, field in _GOAL_FLAGS:
@@ -135,7 +156,38 @@ def explicit(a) -> dict:
     return kw
 
 
+def _flag_names() -> dict:
+    """Config, goal and distribution field names (as TuneConfig, Goals and
+    ScenarioDistribution name them in their errors) -> the flag that sets them."""
+    m = {f: "--" + f.replace("_", "-") for f in _CONFIG_FLAGS}
+    m.update(lam_hat0_range="--lam-hat0", lam_bounds="--lam-bounds", v0_max="--v0",
+             delta="--delta", robustness="--robustness")
+    m.update({"Goals." + f: flag for flag, f in _GOAL_FLAGS})
+    m.update({"ScenarioDistribution." + f: flag for flag, f in _DIST_FLAGS})
+    m.update({"ScenarioDistribution.p_fail": "--p-fail", "ScenarioDistribution.m_rel": "--payload",
+              "ScenarioDistribution.J_rel": "--payload"})
+    return m
+
+
+def flag_error(e: ValueError) -> ValueError:
+    """The config's ``field = value is invalid: ...`` as ``--flag value is invalid: ...``
+    (the command line's words); other messages unchanged."""
+    import re
+
+    msg = " ".join(str(e).split())
+    hit = re.match(r"^([A-Za-z_][\w.]*) = (.*)$", msg)
+    flag = _flag_names().get(hit.group(1)) if hit else None
+    return ValueError(f"{flag} {hit.group(2)}") if flag else ValueError(msg)
+
+
 def build_config(a):
+    try:
+        return _build_config(a)
+    except ValueError as e:
+        raise flag_error(e) from None
+
+
+def _build_config(a):
     from .config import TuneConfig, quick_config
 
     kw = explicit(a)
@@ -176,10 +228,14 @@ def resume_config(a):
             list(old) == list(v) if isinstance(old, (list, tuple)) else old == v)
         if not same:
             raise ValueError(f"--resume: --{k.replace('_', '-')} differs from the checkpointed "
-                             f"run ({old!r}); only --holdout may change")
-    if "holdout" in kw:
-        cur["holdout"] = kw["holdout"]
-    return TuneConfig.from_dict(cur)
+                             f"run ({old!r}); only --holdout and --robustness may change")
+    for k in ("holdout", "robustness"):  # they act after the search
+        if k in kw:
+            cur[k] = kw[k]
+    try:
+        return TuneConfig.from_dict(cur)
+    except ValueError as e:
+        raise flag_error(e) from None
 
 
 class Progress:
@@ -277,6 +333,9 @@ def _run(a, config, notes) -> int:
     doc = postprocess(tuner, out, log=log, extra={"xla": notes})
     g = doc["gains"]
     print("tuned gains: " + ", ".join(f"{k} {g[k]:.4g}" for k in g))
+    from .report import goals_line
+
+    print(goals_line(doc))
     v = doc.get("validation")
     if v:
         from .report import markdown_goals, markdown_rows

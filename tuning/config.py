@@ -21,6 +21,11 @@ from .search import METHODS
 
 HOLDOUT_SEED_OFFSET = 10007
 DELTA_SEED_OFFSET = 20011
+#: the shifted members of the training mixture: seed + MIXTURE_SEED_OFFSET + 101 i (member
+#: i of tuning.robustness.FAMILY); the validation mixture the finalists are re-scored on:
+#: seed + SELECT_SEED_OFFSET (its base part) + 101 i (its members)
+MIXTURE_SEED_OFFSET = 30011
+SELECT_SEED_OFFSET = 40009
 
 #: the training (and held-out) distribution: broader than spacejax.sweep's default, since
 #: tuned gains are judged on scenarios the tuner never saw: earlier onsets, more and longer
@@ -42,9 +47,18 @@ SUCCESS_MARGIN = 0.3
 V0_MAX = 0.2
 
 
-def _int(name, v, lo):
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-        raise ValueError(f"{name} = {v!r} is invalid: must be an integer >= {lo}")
+#: the largest budget accepted: 10^8 rollouts, about 1600 default runs (a day and more on
+#: 2 cores); a larger one is a typo, not a run
+MAX_BUDGET = 10 ** 8
+
+
+def _int(name, v, lo, hi=None):
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo or \
+            (hi is not None and v > hi):
+        rule = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        if name == "budget" and hi is not None:
+            rule += " (10^8 rollouts: about 1600 default runs, more than a day on 2 cores)"
+        raise ValueError(f"{name} = {v!r} is invalid: must be an integer {rule}")
 
 
 def _pos(name, v):
@@ -74,6 +88,19 @@ class TuneConfig:
       lam_hat0_range, v0_max: per-scenario controller initial state.
       delta: (2,) bounds of eq. (26), or None to estimate from ``delta_scenarios`` rollouts.
       lam_bounds: the lam_hat projection of the tuned controller.
+      objective: what the search minimises (``tuning.search.OBJECTIVES``): the pooled mean
+        ITAE ratio, or its worst scenario group ("worst-group"), or the mean of the worse half
+        of the groups ("cvar-groups"); groups of at least ``group_min`` scenarios per
+        minibatch (``tuning.robustness.group_masks``).
+      mixture: share of every training minibatch drawn from the shifted distributions of
+        ``tuning.robustness.FAMILY`` (equal parts, seeds of their own); 0: the training
+        distribution alone.
+      select_set: scenarios of a validation mixture (same composition, seeds of its own)
+        the finalists are re-scored on; 0: re-scored on the training set.
+      member_margin: with a mixture, the ratio constraints hold on every component; the
+        shifted members' ratios are held to the goals tightened by this margin (None: each
+        constraint's own margin, like the training distribution's).
+      robustness: scenarios per shifted distribution in the report's robustness table.
     """
 
     method: str = "cmaes"
@@ -101,6 +128,12 @@ class TuneConfig:
     delta: list | None = None
     delta_scenarios: int = 64
     lam_bounds: tuple = (0.1, 2.0)
+    objective: str = "mean"
+    group_min: int = 16
+    mixture: float = 0.0
+    select_set: int = 0
+    member_margin: float | None = 0.0
+    robustness: int = 1000
 
     def __post_init__(self):
         if self.holdout_seed is None:
@@ -113,15 +146,41 @@ class TuneConfig:
         if self.method not in METHODS:
             raise ValueError(f"method = {self.method!r} is invalid: must be one of "
                              f"{', '.join(METHODS)}")
-        _int("budget", self.budget, 1)
+        _int("budget", self.budget, 1, MAX_BUDGET)
         _int("population", self.population, 2)
         _int("minibatch", self.minibatch, 4)
         _int("train_set", self.train_set, 4)
         _int("finalists", self.finalists, 1)
         _int("holdout", self.holdout, 0)
         _int("delta_scenarios", self.delta_scenarios, 1)
+        _int("robustness", self.robustness, 1)
+        _int("select_set", self.select_set, 0)
+        _int("group_min", self.group_min, 1)
+        from .search import OBJECTIVES
+
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective = {self.objective!r} is invalid: must be one of "
+                             f"{', '.join(OBJECTIVES)}")
+        if isinstance(self.mixture, bool) or not isinstance(self.mixture, (int, float)) or \
+                not 0 <= self.mixture < 1:
+            raise ValueError(f"mixture = {self.mixture!r} is invalid: must be a share in [0, 1)")
+        if self.member_margin is not None and (isinstance(self.member_margin, bool) or not isinstance(
+                self.member_margin, (int, float)) or not 0 <= self.member_margin < 1):
+            raise ValueError(f"member_margin = {self.member_margin!r} is invalid: must be in "
+                             f"[0, 1) or None")
+        if self.select_set % self.minibatch:
+            raise ValueError(f"select_set = {self.select_set} is invalid: must be a multiple of "
+                             f"minibatch ({self.minibatch})")
         for name in ("seed", "holdout_seed"):
             _int(name, getattr(self, name), 0)
+        from .robustness import SEEDS
+
+        taken = {v: k for k, v in SEEDS.items()}
+        for name, sd in self.derived_seeds().items():
+            if sd in taken:
+                raise ValueError(f"seed = {self.seed} is invalid: its {name} seed {sd} is the "
+                                 f"seed of the robustness distribution '{taken[sd]}' (the check "
+                                 f"must stay unseen: pick another seed)")
         if self.train_set % self.minibatch:
             raise ValueError(f"train_set = {self.train_set} is invalid: must be a multiple of "
                              f"minibatch ({self.minibatch})")
@@ -151,6 +210,29 @@ class TuneConfig:
             from .params import check_delta
 
             self.delta = [float(x) for x in check_delta(self.delta)]
+
+    def derived_seeds(self) -> dict:
+        """Every scenario seed this run trains, selects or validates on."""
+        from .robustness import FAMILY
+
+        s = int(self.seed)
+        out = {"training": s, "held-out": int(self.holdout_seed), "delta": s + DELTA_SEED_OFFSET,
+               "validation mixture": s + SELECT_SEED_OFFSET}
+        for i, m in enumerate(FAMILY):
+            out[f"training mixture ({m.name})"] = s + MIXTURE_SEED_OFFSET + 101 * i
+            out[f"validation mixture ({m.name})"] = s + SELECT_SEED_OFFSET + 101 * (i + 1)
+        return out
+
+    def mixture_seeds(self, kind: str) -> list:
+        """(base, member 1, ...) seeds of the training ("train") or validation ("select")
+        mixture."""
+        from .robustness import FAMILY
+
+        s = int(self.seed)
+        if kind == "train":
+            return [s] + [s + MIXTURE_SEED_OFFSET + 101 * i for i in range(len(FAMILY))]
+        return [s + SELECT_SEED_OFFSET] + [s + SELECT_SEED_OFFSET + 101 * (i + 1)
+                                           for i in range(len(FAMILY))]
 
     def goals_(self) -> Goals:
         return Goals(**self.goals)
@@ -187,11 +269,13 @@ def quick_config(**over) -> TuneConfig:
     """The ``--quick`` smoke settings: 6 s at 2 ms, faults between 1 and 4 s, 32 training
     and 32 held-out scenarios, 3 generations of 4."""
     kw = dict(budget=3 * 4 * 16, population=4, minibatch=16, train_set=32, t_final=6.0,
-              dt=2e-3, holdout=32, delta_scenarios=2,
+              dt=2e-3, holdout=32, delta_scenarios=2, robustness=16,
+              select_set=16 if TuneConfig.select_set else 0,
               dist=dict(TRAIN_DIST, onset_min=1.0, onset_max=4.0, ramp_max=2.0))
     kw.update(over)
     return TuneConfig(**kw)
 
 
 __all__ = ["TuneConfig", "quick_config", "TRAIN_DIST", "LAM_HAT0_RANGE", "V0_MAX",
-           "HOLDOUT_SEED_OFFSET", "DELTA_SEED_OFFSET"]
+           "HOLDOUT_SEED_OFFSET", "DELTA_SEED_OFFSET", "MIXTURE_SEED_OFFSET",
+           "SELECT_SEED_OFFSET", "MAX_BUDGET"]

@@ -100,11 +100,21 @@ class Goals:
         return dataclasses.asdict(self)
 
 
+#: the smallest tail the torque statistic averages over
+TAIL_MIN = 3
+
+
+def tail_count(n: int, share: float) -> int:
+    """Scenarios in the tail of ``n``: ceil(share * n), at least :data:`TAIL_MIN`, at most n
+    (rounded up, so the tail never holds less than its share; a product that is an integer
+    up to rounding, e.g. 0.02 x 150, is not pushed to the next one)."""
+    return int(min(n, max(TAIL_MIN, math.ceil(share * n - 1e-9))))
+
+
 def tail_mean(x, share: float) -> float:
-    """Mean of the largest ceil(share * n) values of x (at least 3, at most n)."""
+    """Mean of the largest :func:`tail_count` values of x."""
     x = np.sort(np.asarray(x, float))
-    k = min(len(x), max(3, int(math.ceil(share * len(x)))))
-    return float(np.mean(x[-k:]))
+    return float(np.mean(x[-tail_count(len(x), share):]))
 
 
 def statistics(terms, goals: Goals, *, success_tol: float = SUCCESS_TOL) -> dict:
@@ -152,7 +162,8 @@ def violation(rat: dict, goals: Goals) -> float:
 def rank_key(rat: dict, goals: Goals) -> tuple:
     """Feasibility-first order: (infeasible?, violation or objective)."""
     v = violation(rat, goals)
-    f = rat["itae"] if math.isfinite(rat["itae"]) else math.inf
+    f = rat.get("objective", rat["itae"])  # the search objective (tuning.search.OBJECTIVES)
+    f = f if math.isfinite(f) else math.inf
     return (1, v) if v > 0 else (0, f)
 
 
@@ -166,4 +177,4 @@ def goal_met(rat_holdout: dict, goals: Goals) -> dict:
 
 
 __all__ = ["Goals", "statistics", "ratios", "violation", "rank_key", "goal_met", "tail_mean",
-           "SUCCESS_TOL"]
+           "tail_count", "SUCCESS_TOL", "TAIL_MIN"]

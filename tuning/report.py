@@ -20,6 +20,7 @@ import numpy as np
 import spacejax as sj
 
 from .engine import RolloutSettings, population_metrics
+from .search import GRAD_COST
 from .params import THETA_NAMES, constrain
 from .problem import Goals, goal_met, ratios, statistics
 
@@ -142,12 +143,46 @@ def _versions() -> dict:
             "python": platform.python_version(), "machine": platform.machine()}
 
 
-def gains_document(tuner, *, validation=None, extra=None) -> dict:
+def goals_summary(validation=None, robustness=None) -> dict:
+    """Whether the gains met their goals: ``goals_met`` True (every goal on the held-out set
+    and on every robustness distribution), False (which are missed: ``goals_missed``, by
+    set), or None (nothing was validated)."""
+    missed, checked = {}, False
+    if validation is not None:
+        checked = True
+        m = [k for k, ok in validation["goal_met"].items() if not ok]
+        if m:
+            missed["held-out"] = m
+    if robustness is not None:
+        checked = True
+        for name, v in robustness["distributions"].items():
+            m = [k for k, ok in v["goal_met"].items() if not ok]
+            if m:
+                missed[name] = m
+    return {"goals_met": (not missed) if checked else None, "goals_missed": missed}
+
+
+def goals_line(doc: dict) -> str:
+    """One line for the CLI's summary: met, missed (which, where), or not checked."""
+    met = doc.get("goals_met")
+    if met is None:
+        return "goals: not checked (no held-out validation)"
+    if met:
+        n = len((doc.get("robustness") or {}).get("distributions", {}))
+        return ("goals: all five met on the held-out set"
+                + (f" and on all {n} robustness distributions" if n else ""))
+    return ("goals: MISSED - " + "; ".join(f"{where}: {', '.join(ks)}"
+                                          for where, ks in doc["goals_missed"].items())
+            + " (tuned_gains.json records goals_met: false)")
+
+
+def gains_document(tuner, *, validation=None, robustness=None, extra=None) -> dict:
     c = tuner.config
     res = tuner.result
     con = constrain(res["theta"], tuner.delta)
     f = lambda x: float(np.asarray(x))
     doc = {
+        **goals_summary(validation, robustness),
         "gains": {k: f(getattr(con, k)) for k in GAIN_FIELDS},
         "constraint": {"equation": "k2i = alpha / beta + rho_i, 0 < rho_i <= 2 delta_i (eq. 32)",
                        "alpha": f(con.alpha), "beta": f(con.beta),
@@ -161,7 +196,8 @@ def gains_document(tuner, *, validation=None, extra=None) -> dict:
                                      "v0_max": c.v0_max}},
         "training": {"ratios": res["ratios"], "feasible": res["feasible"],
                      "finalists": res["finalists"], "spent_rollouts": tuner.ctx.spent,
-                     "n_candidates": len(tuner.candidates)},
+                     "spent": res.get("spent"), "selected_on": tuner.ctx.select_on,
+                     "objective": c.objective, "n_candidates": len(tuner.candidates)},
         "delta_estimate": tuner.delta_info,
         "seeds": {"train": c.seed, "holdout": c.holdout_seed},
         "versions": _versions(),
@@ -169,6 +205,8 @@ def gains_document(tuner, *, validation=None, extra=None) -> dict:
     }
     if validation is not None:
         doc["validation"] = validation
+    if robustness is not None:
+        doc["robustness"] = robustness
     if extra:
         doc.update(extra)
     return doc
@@ -204,14 +242,32 @@ def markdown_goals(validation: dict, goals: Goals) -> str:
     return s
 
 
+def budget_text(spent: dict | None, config) -> str:
+    """What the run spent, against its budget, in words: the search's steps are never cut,
+    so the last one may end past the budget (said, with its cost); the finalists'
+    re-scoring comes after the budget (said, with its size)."""
+    if not spent:
+        return f"Budget {config.budget} rollouts."
+    b, srch, sel = spent["budget"], spent["search"], spent["selection"]
+    s = f"Search budget {b:.0f} rollouts, {srch:.0f} spent by the search"
+    if srch > b:
+        last = srch - spent["last_step_from"]
+        s += (f" (its last step began at {spent['last_step_from']:.0f}, with "
+              f"{b - spent['last_step_from']:.0f} left, and cost {last:.0f}: a step is never "
+              f"cut, and a gradient step costs {GRAD_COST:g} x {config.minibatch} rollouts)")
+    s += (f"; then {sel:.0f} to re-score the finalists after the budget; "
+          f"{spent['total']:.0f} rollouts in all.")
+    return s
+
+
 def render_report(tuner, doc, figs) -> str:
     c = tuner.config
     res = tuner.result
     goals = Goals(**c.goals)
     con = constrain(res["theta"], tuner.delta)
     s = ["# SMFTC gain tuning report", "",
-         f"Method `{c.method}`, budget {c.budget} rollouts ({tuner.ctx.spent:.0f} spent), "
-         f"training set of {c.train_set} scenarios in minibatches of {c.minibatch}, "
+         f"Method `{c.method}`. {budget_text(res.get('spent'), c)} Training set of "
+         f"{c.train_set} scenarios in minibatches of {c.minibatch}, "
          f"{c.t_final:g} s at dt = {c.dt:g} s ({c.dtype}, true sign), seeds train {c.seed}, "
          f"held-out {c.holdout_seed}. Controller initial state per scenario: lam_hat(0) ~ "
          f"U{list(c.lam_hat0_range)}, v(0) ~ U[-{c.v0_max:g}, {c.v0_max:g}].", "",
@@ -226,10 +282,17 @@ def render_report(tuner, doc, figs) -> str:
              + f" | {float(np.asarray(con.beta)):.4g} | {rho[0]:.4g} | {rho[1]:.4g} |")
     s += ["", f"delta = ({tuner.delta[0]:.4g}, {tuner.delta[1]:.4g}) "
           f"({tuner.delta_info.get('method', '')}).", "",
-          "## Training set (the constrained problem, limits tightened by the margins "
+          f"Search objective `{c.objective}`" + (f" (scenario groups of at least {c.group_min})"
+                                                   if c.objective != "mean" else "")
+          + (f"; training mixture: {c.mixture:g} of every minibatch from the shifted family"
+             if c.mixture else "")
+          + f"; finalists re-scored on the {tuner.ctx.select_on}"
+          + (f" ({c.select_set} scenarios)" if c.select_set else "") + ".", "",
+          f"## {'Validation mixture' if c.select_set else 'Training set'} (the result's "
+          "ratios where it was selected; the constrained problem, limits tightened by the margins "
           + ", ".join(f"{k} {v:g}" for k, v in goals.margins().items())
           + f"; success below {goals.train_success_tol():g} rad)", "",
-          "| ITAE ratio | success | tau (tail mean / paper p99) | chattering | lam error | feasible |",
+          "| ITAE ratio | success | tau (tail mean / paper tail mean) | chattering | lam error | feasible |",
           "|---|---|---|---|---|---|",
           "| " + " | ".join(_fmt(res["ratios"][k]) for k in ("itae", "success", "tau", "chattering", "lam"))
           + f" | {'yes' if res['feasible'] else 'no'} |", ""]
@@ -239,6 +302,18 @@ def render_report(tuner, doc, figs) -> str:
               markdown_rows(v["rows"]), "", markdown_goals(v, goals), ""]
         if not v["all_met"]:
             s += ["**This run does not meet every goal** (rows marked no).", ""]
+    rob = doc.get("robustness")
+    if rob is not None:
+        from .robustness import markdown as rob_markdown
+
+        s += [f"## Robustness: shifted distributions ({rob['n']} scenarios each, seeds the "
+              f"tuner never trained or selected on, true sign, float64)", "",
+              "Ratios tuned / paper on the same scenarios, goals as in the held-out table "
+              "(`python -m tuning.robustness --gains tuned_gains.json` recomputes it).", "",
+              rob_markdown(rob, goals), ""]
+    if doc.get("goals_met") is False:
+        s += ["**Goals missed**: " + "; ".join(f"{w}: {', '.join(k)}"
+                                                for w, k in doc["goals_missed"].items()), ""]
     s += ["## Case 5.2 (true sign)", "",
           "| controller | post-fault ITAE | max abs tau | chattering | lam error |",
           "|---|---|---|---|---|"]
@@ -265,14 +340,22 @@ def postprocess(tuner, out: str, *, log=None, devices=None, extra=None) -> dict:
         validation, values = validate(tuner.result["theta"], tuner.delta, c, devices=devices,
                                       log=log)
     t_val = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    from . import robustness
+
+    rob = robustness.evaluate(tuner.result["theta"], tuner.delta, lam_bounds=c.lam_bounds,
+                              t_final=c.t_final, dt=c.dt, n=c.robustness, goals=Goals(**c.goals),
+                              base=robustness.base_fields(c), devices=devices, log=log)
+    t_rob = time.perf_counter() - t0
     tuned = sj.SMFTCGains(**{k: float(np.asarray(getattr(constrain(tuner.result["theta"], tuner.delta), k)))
                              for k in GAIN_FIELDS})
     trajs = case52({"paper gains": sj.paper_gains(), "tuned gains": tuned}, c)
     figs = figures(out, tuner.history(), trajs, values)
-    doc = gains_document(tuner, validation=validation,
+    doc = gains_document(tuner, validation=validation, robustness=rob,
                          extra={"case52": {k: _traj_row(t) for k, t in trajs.items()},
                                 "figures": figs,
-                                "timing": {**tuner.timing, "validation_s": t_val},
+                                "timing": {**tuner.timing, "validation_s": t_val,
+                                           "robustness_s": t_rob},
                                 **(extra or {})})
     write_json(os.path.join(out, GAINS_FILE), doc)
     with open(os.path.join(out, REPORT_FILE), "w") as fh:

@@ -36,7 +36,9 @@ import numpy as np
 
 from .engine import TERMS, RolloutSettings, population_grads, population_metrics
 from .params import N_THETA
-from .problem import Goals, SUCCESS_TOL, rank_key, ratios, statistics, tail_mean, violation
+from .problem import (Goals, SUCCESS_TOL, rank_key, ratios, statistics, tail_count, tail_mean,
+                      violation)
+from .robustness import group_masks
 
 #: theta entries CMA-ES does not move: u_alpha. Only alpha / beta (in k2i) and alpha Gamma
 #: (eq. (20)) reach the controller, and beta and Gamma already move both; a search over
@@ -61,33 +63,68 @@ class Context:
     """
 
     def __init__(self, train, delta, theta0, settings: RolloutSettings, goals: Goals,
-                 *, minibatch: int, population: int, devices=None, log=None):
+                 *, minibatch: int, population: int, devices=None, log=None,
+                 objective: str = "mean", group_min: int = 16, select=None,
+                 components=None, select_components=None, member_margin=None):
         n = len(train)
         if minibatch < 1 or n % minibatch:
             raise ValueError(f"minibatch = {minibatch!r} is invalid: must divide the training "
                              f"set size ({n})")
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective = {objective!r} is invalid: must be one of "
+                             f"{', '.join(OBJECTIVES)}")
         self.train, self.delta, self.settings, self.goals = train, np.asarray(delta, float), settings, goals
         self.theta0 = np.asarray(theta0, float)
         self.minibatch, self.population, self.devices = minibatch, population, devices
+        self.objective, self.group_min = objective, int(group_min)
         self.parts = [train.take(np.arange(i, i + minibatch)) for i in range(0, n, minibatch)]
+        # mixture components (0: the training distribution, 1..: shifted members): the ratio
+        # constraints hold on every component, not only on the pooled batch
+        comp = np.zeros(n, int) if components is None else np.asarray(components, int)
+        # the shifted members' ratios are held to the goals tightened by ``member_margin``
+        # instead of each constraint's own margin (None: the same margins as the rest); a
+        # member has few scenarios per minibatch, so its ratios are noisier
+        m = goals.margins()
+        self.member_scale = {k: 1.0 if member_margin is None else
+                             (1.0 - m[k]) / (1.0 - float(member_margin)) for k in m}
+        self.comp = [comp[i:i + minibatch] for i in range(0, n, minibatch)]
         self.spent = 0.0
         self.log = log or (lambda msg: None)
-        ref_terms = [self.values(self.theta0[None], k, count=False)[0]
-                     for k in range(len(self.parts))]
-        self.ref = [self.stats(t) for t in ref_terms]  # the paper's gains, per part
-        self.ref_all = self.stats(np.concatenate(ref_terms))
+        self.masks = [group_masks(p) for p in self.parts]
+        self.ref_terms = [self.values(self.theta0[None], k, count=False)[0]
+                          for k in range(len(self.parts))]
+        self.ref = [self.stats(t) for t in self.ref_terms]  # the paper's gains, per part
+        self.ref_all = self.stats(np.concatenate(self.ref_terms))
+        # where the finalists are re-scored: a validation set of its own, or the training set
+        if select is not None and len(select) % minibatch:
+            raise ValueError(f"select set of {len(select)} scenarios: must be a multiple of "
+                             f"minibatch ({minibatch})")
+        self.select_parts = self.parts if select is None else [
+            select.take(np.arange(i, i + minibatch)) for i in range(0, len(select), minibatch)]
+        self.select_on = "training set" if select is None else "validation set"
+        sel_ref = self.ref_terms if select is None else [
+            self._eval(self.theta0[None], b)[0] for b in self.select_parts]
+        self.select_ref_terms = np.concatenate(sel_ref)
+        self.select_ref = self.stats(self.select_ref_terms)
+        self.select_masks = group_masks(train if select is None else select)
+        self.select_comp = (comp if select is None else
+                            (np.zeros(len(select), int) if select_components is None
+                             else np.asarray(select_components, int)))
 
-    def values(self, thetas, part: int, *, count=True) -> np.ndarray:
-        """True-sign terms (P, minibatch, 6) of up to ``population`` thetas on one part."""
+    def _eval(self, thetas, batch) -> np.ndarray:
         thetas = np.atleast_2d(np.asarray(thetas, float))
         p = thetas.shape[0]
         if p > self.population:
             raise ValueError(f"{p} candidates: at most population = {self.population}")
         pad = np.concatenate([thetas, np.repeat(thetas[:1], self.population - p, axis=0)])
-        out = population_metrics(pad, self.parts[part], self.delta, self.settings,
-                                 devices=self.devices)[:p]
+        return population_metrics(pad, batch, self.delta, self.settings,
+                                  devices=self.devices)[:p]
+
+    def values(self, thetas, part: int, *, count=True) -> np.ndarray:
+        """True-sign terms (P, minibatch, 6) of up to ``population`` thetas on one part."""
+        out = self._eval(thetas, self.parts[part])
         if count:
-            self.spent += p * self.minibatch
+            self.spent += out.shape[0] * self.minibatch
         return out
 
     def grads(self, theta, part: int):
@@ -101,20 +138,75 @@ class Context:
         """Training statistics (success with the training tolerance)."""
         return statistics(terms, self.goals, success_tol=self.goals.train_success_tol())
 
+    def component_ratios(self, rat, terms, ref_terms, comp) -> dict:
+        """``rat`` with each ratio constraint (torque tail, chattering, lam error) the
+        largest of the pooled one and each mixture component's (its own scenarios against
+        the paper's on them): a tail or mean pooled over a mixture is set by its harshest
+        component and lets the others loose."""
+        cs = np.unique(comp)
+        if len(cs) < 2:
+            return rat
+        rat = dict(rat, pooled={k: rat[k] for k in ("tau", "chattering", "lam")})
+        scale = getattr(self, "member_scale", {})
+        for c in cs:
+            m = comp == c
+            rc = ratios(self.stats(terms[m]), self.stats(ref_terms[m]))
+            for k in ("tau", "chattering", "lam"):
+                rat[k] = max(rat[k], rc[k] * (scale.get(k, 1.0) if c > 0 else 1.0))
+        return rat
+
     def score(self, terms, part: int) -> tuple[dict, tuple]:
         rat = ratios(self.stats(terms), self.ref[part])
+        rat = self.component_ratios(rat, terms, self.ref_terms[part], self.comp[part])
+        rat["objective"] = objective_value(self.objective, terms, self.ref_terms[part],
+                                           self.masks[part], rat["itae"], self.group_min)
         return rat, rank_key(rat, self.goals)
 
     def rescore(self, thetas) -> list[tuple[dict, tuple]]:
-        """Ratios and keys of thetas on the whole training set (all parts)."""
+        """Ratios and keys of thetas on the whole selection set (the validation set when
+        there is one, else the training set; all its parts)."""
         thetas = np.atleast_2d(thetas)
-        per = [self.values(thetas, k) for k in range(len(self.parts))]
+        per = [self._eval(thetas, b) for b in self.select_parts]
+        self.spent += thetas.shape[0] * self.minibatch * len(self.select_parts)
         out = []
         for i in range(thetas.shape[0]):
-            terms = np.concatenate([per[k][i] for k in range(len(self.parts))])
-            rat = ratios(self.stats(terms), self.ref_all)
+            terms = np.concatenate([per[k][i] for k in range(len(self.select_parts))])
+            rat = ratios(self.stats(terms), self.select_ref)
+            rat = self.component_ratios(rat, terms, self.select_ref_terms, self.select_comp)
+            rat["objective"] = objective_value(self.objective, terms, self.select_ref_terms,
+                                               self.select_masks, rat["itae"], self.group_min)
             out.append((rat, rank_key(rat, self.goals)))
         return out
+
+
+#: what the search minimises: the pooled mean ITAE ratio, the worst scenario group's ratio,
+#: or the mean of the worse half of the groups (CVaR_0.5 over groups)
+OBJECTIVES = ("mean", "worst-group", "cvar-groups")
+
+
+def objective_value(objective: str, terms, ref_terms, masks: dict, pooled: float,
+                    group_min: int = 16) -> float:
+    """The search objective of one candidate's terms against the paper's on the same
+    scenarios: ``pooled`` (the mean ITAE ratio) for "mean"; else the ITAE ratio per
+    scenario group (:func:`tuning.robustness.group_ratios`, groups of at least
+    ``group_min`` scenarios) reduced to its maximum ("worst-group") or the mean of its
+    larger half ("cvar-groups"). A shifted distribution that re-weights the groups cannot
+    push the pooled ratio above the worst group's (a ratio of sums is at most the largest
+    ratio of its parts)."""
+    if objective == "mean":
+        return pooled
+    from .robustness import group_ratios
+
+    t, r = np.asarray(terms, float), np.asarray(ref_terms, float)
+    ok, ok_r = t[:, _I["diverged"]] == 0, r[:, _I["diverged"]] == 0
+    g = group_ratios(t[:, _I["itae"]], r[:, _I["itae"]], ok, ok_r, masks, min_count=group_min)
+    vals = sorted((v if math.isfinite(v) else math.inf for v in g.values()), reverse=True)
+    if not vals:
+        return pooled
+    if objective == "worst-group":
+        return max(vals[0], pooled)
+    k = max(1, int(math.ceil(len(vals) / 2)))
+    return max(float(np.mean(vals[:k])), pooled)
 
 
 @dataclasses.dataclass
@@ -202,7 +294,8 @@ class CMAES:
 def _eps_key(rat: dict, v: float, eps: float) -> tuple:
     """Feasibility-first with violations up to ``eps`` counted as feasible."""
     if v <= eps:
-        return (0, rat["itae"] if math.isfinite(rat["itae"]) else math.inf)
+        f = rat.get("objective", rat["itae"])
+        return (0, f if math.isfinite(f) else math.inf)
     return (1, v)
 
 
@@ -253,8 +346,7 @@ def batch_gradients(val, jac, ref: dict, goals: Goals) -> dict:
     out["itae"] = (math.log(max(itae, 1e-300) / ref["itae"]),
                    J[:, _I["itae"]].mean(axis=0) / max(itae, 1e-300))
     tau = v[:, _I["max_tau"]]
-    k = min(len(tau), max(3, int(math.ceil(goals.tau_tail * len(tau)))))
-    top = np.argsort(tau)[-k:]
+    top = np.argsort(tau)[-tail_count(len(tau), goals.tau_tail):]
     out["tau"] = (tail_mean(tau, goals.tau_tail) / ref["tau_tail"] / lim["tau"] - 1.0,
                   J[top, _I["max_tau"]].mean(axis=0) / ref["tau_tail"] / lim["tau"])
     out["chattering"] = (v[:, _I["chattering"]].mean() / ref["chattering"] / lim["chattering"] - 1.0,
@@ -413,6 +505,11 @@ class SearchResult:
     spent: float
     wall_s: float
     finalists: list
+    #: rollouts spent by the search steps (``spent`` adds the selection's re-scoring), and
+    #: the rollouts spent before the last step began (a step is never cut: the last one may
+    #: end past the budget)
+    search_spent: float = 0.0
+    last_step_from: float = 0.0
 
 
 def _record(c: Candidate) -> dict:
@@ -457,7 +554,9 @@ def run(method, ctx: Context, budget: float, *, n_final: int | None = None,
     t0 = time.perf_counter()
     cands = [] if candidates is None else candidates
     best = min(cands, key=lambda c: c.key) if cands else None
+    last_from = ctx.spent
     while ctx.spent < budget:
+        last_from = ctx.spent
         out = method.step(ctx)
         cands += out
         for c in out:
@@ -468,9 +567,11 @@ def run(method, ctx: Context, budget: float, *, n_final: int | None = None,
         if progress:
             progress(ctx.spent, budget, best, time.perf_counter() - t0)
     n_final = ctx.population if n_final is None else n_final
+    search_spent = ctx.spent
     theta, rat, key, finalists = select(ctx, cands, method.finalists(n_final), n_final)
     return SearchResult(theta=theta, ratios=rat, key=key, history=[_record(c) for c in cands],
-                        spent=ctx.spent, wall_s=time.perf_counter() - t0, finalists=finalists)
+                        spent=ctx.spent, wall_s=time.perf_counter() - t0, finalists=finalists,
+                        search_spent=search_spent, last_step_from=last_from)
 
 
 __all__ = ["GRAD_COST", "METHODS", "Context", "Candidate", "CMAES", "RandomSearch",

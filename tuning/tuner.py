@@ -33,6 +33,32 @@ def sample_batch(config: TuneConfig, seed: int, n: int):
     return sample_scenarios(seed, n, config.distribution()).numpy()
 
 
+def training_set(config: TuneConfig, kind: str = "train"):
+    """(scenarios, mixture component of each) of the training set (``kind="train"``:
+    ``train_set`` scenarios) or the validation mixture (``"select"``: ``select_set``) of a
+    config: with ``mixture`` > 0 every minibatch
+    holds that share of the shifted distributions of :data:`tuning.robustness.FAMILY`
+    (seeds of their own, never the family's), else the training distribution alone (the
+    validation set then draws it from ``seed + SELECT_SEED_OFFSET``)."""
+    from .robustness import base_fields, mixture
+
+    c = config
+    n = c.train_set if kind == "train" else c.select_set
+    seeds = c.mixture_seeds(kind)
+    if not c.mixture:
+        return sample_batch(c, seeds[0], n), np.zeros(n, int)
+    return mixture(c.distribution(), seeds, n, c.minibatch, c.mixture,
+                   base=base_fields(c), t_final=float(c.t_final))
+
+
+def mixture_text(config: TuneConfig) -> str:
+    from .robustness import FAMILY, mixture_counts
+
+    nb, per = mixture_counts(config.minibatch, config.mixture, len(FAMILY))
+    return (f"each minibatch {nb} of the training distribution and {per} of each of "
+            + ", ".join(m.name for m in FAMILY))
+
+
 class CheckpointError(ValueError):
     """A checkpoint file that cannot be read back (the message names it)."""
 
@@ -81,12 +107,17 @@ class Tuner:
         delta = self._delta()
         init = from_gains(sj.paper_gains(), delta)
         self.init_note = init.note
-        train = sample_batch(c, c.seed, c.train_set)
-        self.log(f"training set: {c.train_set} scenarios in minibatches of {c.minibatch}; "
-                 f"reference (paper gains) ...")
+        train, comp = training_set(c)
+        select, sel_comp = training_set(c, "select") if c.select_set else (None, None)
+        self.log(f"training set: {c.train_set} scenarios in minibatches of {c.minibatch}"
+                 + (f" ({mixture_text(c)})" if c.mixture else "")
+                 + (f"; validation mixture of {c.select_set}" if select is not None else "")
+                 + "; reference (paper gains) ...")
         self.ctx = search.Context(train, delta, init.theta, self.settings(), c.goals_(),
                                   minibatch=c.minibatch, population=c.population,
-                                  devices=self.devices, log=self.log)
+                                  devices=self.devices, log=self.log, objective=c.objective,
+                                  group_min=c.group_min, select=select, components=comp,
+                                  select_components=sel_comp, member_margin=c.member_margin)
         self.method = self._make_method(init.theta)
         self.timing["setup_s"] = time.perf_counter() - t0
 
@@ -148,7 +179,11 @@ class Tuner:
                          candidates=self.candidates, after_step=after_step, progress=shown)
         self.timing["select_s"] = time.perf_counter() - last[0]
         self.result = {"theta": res.theta, "ratios": res.ratios, "feasible": res.key[0] == 0,
-                       "finalists": res.finalists}
+                       "finalists": res.finalists,
+                       "spent": {"budget": c.budget, "search": res.search_spent,
+                                 "last_step_from": res.last_step_from,
+                                 "selection": res.spent - res.search_spent,
+                                 "total": res.spent}}
         return self.result
 
     def history(self) -> list:

@@ -1,0 +1,253 @@
+"""The shifted scenario family of tuning.robustness, the robust search objective, the
+training / validation mixtures, and the robustness CLI's bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tuning import robustness as R
+from tuning.engine import TERMS
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+I = {t: i for i, t in enumerate(TERMS)}
+
+
+def _leaves(sc):
+    import jax
+
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(sc)]
+
+
+def test_the_family_is_named_seeded_and_deterministic():
+    assert len(R.FAMILY) >= 4
+    assert len(set(R.NAMES)) == len(R.NAMES) and len(set(R.SEEDS.values())) == len(R.NAMES)
+    import dataclasses
+
+    from spacejax import ScenarioDistribution
+
+    base = ScenarioDistribution(**R.base_fields())
+    for s in R.FAMILY:
+        d = s.distribution()
+        changed = {f.name for f in dataclasses.fields(d)
+                   if not np.array_equal(np.asarray(getattr(d, f.name), float),
+                                         np.asarray(getattr(base, f.name), float))}
+        assert changed == set(s.changes), (s.name, changed)  # shifts exactly what it says
+        a, b = s.sample(6), s.sample(6)
+        for x, y in zip(_leaves(a), _leaves(b)):
+            assert np.array_equal(x, y)  # same seed, same scenarios, every time
+        # a slice is the same draw (scenario i depends on (seed, i) only)
+        for x, y in zip(_leaves(s.sample(3, start=3)), _leaves(a.take(np.arange(3, 6)))):
+            assert np.array_equal(x, y)
+    # the members differ from each other (their own seeds and fields)
+    lam = [np.asarray(s.sample(6).fault.lam) for s in R.FAMILY]
+    assert all(not np.array_equal(lam[0], x) for x in lam[1:])
+
+
+def test_family_shifts_lie_where_they_say():
+    sc = {s.name: s.sample(200) for s in R.FAMILY}
+    amp = np.asarray(sc["reference"].reference.amplitude)
+    assert amp.max() > 1.0 and amp.min() >= 0.6  # beyond the training range 0.5-1.0
+    lam = np.asarray(sc["faults"].fault.lam)
+    both = np.mean(np.all(lam < 1, axis=1))
+    assert both > 0.8 and lam[lam < 1].max() <= 0.5 and lam.min() >= 0.1
+    lh0 = np.asarray(sc["initial"].lam_hat0)
+    assert lh0.min() < 0.5 and lh0.max() > 1.5
+
+
+def test_family_names_are_checked():
+    assert [s.name for s in R.family(["faults", "reference"])] == ["reference", "faults"]
+    with pytest.raises(ValueError, match="'nope'.*must be among"):
+        R.family(["faults", "nope"])
+    with pytest.raises(ValueError, match="robustness = 0 is invalid"):
+        R.check_size(0, "robustness")
+
+
+def _group_case():
+    """Scenarios in three groups (20 with no fault, 20 with one, 20 with two failing joints),
+    the paper's ITAE 1 everywhere; candidate ``uniform`` has ratio 0.05 in every group,
+    ``uneven`` 0.01 in two groups and 0.12 in the third: a better pooled mean (0.0467 <
+    0.05), but one group more than twice as bad."""
+    from spacejax import FaultScenario, Scenarios, SineReference, paper_robot
+    import jax
+
+    n = 60
+    nf = np.repeat([0, 1, 2], 20)
+    lam = np.ones((n, 2))
+    lam[nf >= 1, 0] = 0.5
+    lam[nf == 2, 1] = 0.5
+    rob = jax.tree_util.tree_map(lambda a: np.full(n, float(a)), paper_robot())
+    from spacejax.rollout import PlantState
+
+    sc = Scenarios(robot=rob, fault=FaultScenario(t_fault=np.full((n, 2), 10.0), lam=lam,
+                                                  ramp=np.zeros((n, 2))),
+                   reference=SineReference(amplitude=np.full((n, 2), 0.7), omega=np.ones((n, 2)),
+                                           phase=np.zeros((n, 2)), offset=np.zeros((n, 2))),
+                   x0=PlantState(np.zeros((n, 3)), np.zeros((n, 3))))
+
+    def terms(itae):
+        t = np.zeros((n, len(TERMS)))
+        t[:, I["itae"]] = itae
+        return t
+
+    ref = terms(np.ones(n))
+    uniform = terms(np.full(n, 0.05))
+    uneven = terms(np.where(nf == 2, 0.12, 0.01))
+    return sc, ref, uniform, uneven
+
+
+def test_robust_objective_ranks_uniformly_good_above_good_on_average():
+    from tuning.search import objective_value
+
+    sc, ref, uniform, uneven = _group_case()
+    masks = R.group_masks(sc)
+    assert [int(masks[f"faults={k}"].sum()) for k in range(3)] == [20, 20, 20]
+    pooled = {k: float(t[:, I["itae"]].mean() / ref[:, I["itae"]].mean())
+              for k, t in (("uniform", uniform), ("uneven", uneven))}
+    assert pooled["uneven"] < pooled["uniform"]  # the pooled mean prefers the uneven one
+    f = lambda obj, t, k: objective_value(obj, t, ref, masks, pooled[k], group_min=10)
+    assert f("mean", uneven, "uneven") < f("mean", uniform, "uniform")
+    for obj in ("worst-group", "cvar-groups"):
+        assert f(obj, uniform, "uniform") < f(obj, uneven, "uneven"), obj
+    assert f("worst-group", uneven, "uneven") == pytest.approx(0.12)
+    assert f("worst-group", uniform, "uniform") == pytest.approx(0.05)
+    # and through the search's order: feasibility-first, then the objective
+    from tuning.problem import Goals, rank_key
+
+    base = {"success": 1.0, "tau": 1.0, "chattering": 1.0, "lam": 1.0}
+    k_uni = rank_key({**base, "itae": pooled["uniform"],
+                      "objective": f("worst-group", uniform, "uniform")}, Goals())
+    k_une = rank_key({**base, "itae": pooled["uneven"],
+                      "objective": f("worst-group", uneven, "uneven")}, Goals())
+    assert k_uni < k_une
+
+
+def test_group_ratio_is_inf_where_the_candidate_diverged_on_a_whole_group():
+    sc, ref, uniform, _ = _group_case()
+    masks = R.group_masks(sc)
+    ok = np.ones(len(ref), bool)
+    bad = ok.copy()
+    bad[masks["faults=2"]] = False
+    g = R.group_ratios(uniform[:, 0], ref[:, 0], bad, ok, masks)
+    assert g["faults=2"] == math.inf and g["faults=1"] == pytest.approx(0.05)
+
+
+def test_training_and_validation_mixtures_have_equal_minibatches_and_unseen_seeds():
+    from tuning.config import quick_config
+    from tuning.tuner import training_set
+
+    c = quick_config(delta=[0.05, 0.08], mixture=0.5, select_set=32)
+    nb, per = R.mixture_counts(c.minibatch, c.mixture, len(R.FAMILY))
+    assert nb + per * len(R.FAMILY) == c.minibatch and per == 1
+    sc, label = R.mixture(c.distribution(), c.mixture_seeds("train"), c.train_set, c.minibatch,
+                          c.mixture, base=R.base_fields(c), t_final=c.t_final)
+    assert len(sc) == c.train_set
+    for k in range(c.train_set // c.minibatch):  # the same composition in every minibatch
+        part = label[k * c.minibatch:(k + 1) * c.minibatch]
+        assert np.bincount(part, minlength=len(R.FAMILY) + 1).tolist() == [nb] + [per] * len(R.FAMILY)
+    (tr, comp), (sel, _) = training_set(c), training_set(c, "select")
+    assert np.array_equal(comp, label)
+    assert not np.array_equal(np.asarray(tr.fault.lam), np.asarray(sel.fault.lam[:32]))
+    seeds = set(c.derived_seeds().values())
+    assert len(seeds) == len(c.derived_seeds()) and not seeds & set(R.SEEDS.values())
+    # mixture 0: the training distribution alone, the same draw as before mixtures existed
+    from tuning.tuner import sample_batch
+
+    c0 = quick_config(delta=[0.05, 0.08])
+    for x, y in zip(_leaves(training_set(c0)[0]), _leaves(sample_batch(c0, c0.seed, c0.train_set))):
+        assert np.array_equal(x, y)
+
+
+def test_a_seed_that_would_draw_a_family_seed_is_refused():
+    from tuning.config import HOLDOUT_SEED_OFFSET, TuneConfig
+
+    bad = R.SEEDS["faults"] - HOLDOUT_SEED_OFFSET
+    with pytest.raises(ValueError, match="robustness distribution 'faults'"):
+        TuneConfig(seed=bad)
+
+
+def test_a_gains_file_without_the_robustness_table_still_loads(tmp_path):
+    import tuning
+    from tuning.gainsfile import load_document
+    from tuning.report import goals_line
+
+    doc = load_document("default")
+    old = {k: v for k, v in doc.items() if k not in ("robustness", "goals_met", "goals_missed")}
+    p = tmp_path / "old.json"
+    p.write_text(json.dumps(old))
+    g = tuning.load_gains(str(p))
+    assert g == tuning.load_gains("default")
+    assert tuning.load_controller(str(p)).sign == "hard"
+    assert goals_line(old).startswith("goals: not checked")
+    theta, delta = R._theta_of(old, p)  # what the robustness CLI scores
+    assert theta.shape == (8,) and delta.shape == (2,)
+
+
+def _cli(args):
+    return subprocess.run([sys.executable, "-m", "tuning.robustness"] + args,
+                          capture_output=True, text=True, cwd=ROOT, timeout=300)
+
+
+@pytest.mark.parametrize("args,words", [
+    (["--gains", "default", "--distributions", "faults,nope"], "'nope'"),
+    (["--gains", "default", "--robustness", "0"], "--robustness 0 is invalid"),
+    (["--gains", "default", "--robustness", "-5"], "--robustness -5 is invalid"),
+    (["--gains", "NOFILE.json"], "NOFILE.json"),
+    (["--gains", "BADJSON"], "BADJSON"),
+    (["--gains", "NOTHETA"], "not a tuned-gains file"),
+    (["--gains", "default", "--lam-bounds", "2,1"], "--lam-bounds"),
+])
+def test_robustness_cli_bad_input_gets_one_line_and_exit_2(tmp_path, args, words):
+    (tmp_path / "BADJSON").write_text("{not json")
+    (tmp_path / "NOTHETA").write_text(json.dumps({"gains": {"k11": 1.0}}))
+    args = [str(tmp_path / a) if a in ("BADJSON", "NOTHETA", "NOFILE.json") else a for a in args]
+    r = _cli(args)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("python -m tuning.robustness: error:"), r.stderr
+    assert words in lines[0], lines[0]
+
+
+def test_optimize_refuses_robustness_0_and_names_the_flag(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "tuning.optimize", "--quick", "--out",
+                        str(tmp_path / "o"), "--robustness", "0"], capture_output=True, text=True,
+                       cwd=ROOT, timeout=300)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [
+        "python -m tuning.optimize: error: --robustness 0 is invalid: must be an integer >= 1"]
+
+
+def test_ratio_constraints_hold_on_every_mixture_component():
+    """A torque tail pooled over a mixture is set by its harshest component: a candidate
+    that doubles the torque on the mild component passes the pooled tail, not the
+    per-component one."""
+    from tuning import search
+    from tuning.problem import Goals
+
+    class C:
+        stats = search.Context.stats
+        component_ratios = search.Context.component_ratios
+        goals = Goals()
+
+    n = 100
+    comp = np.repeat([0, 1], 50)
+    ref = np.zeros((n, len(TERMS)))
+    ref[:, I["itae"]] = 1.0
+    ref[:, I["chattering"]] = 1.0
+    ref[:, I["lam_error"]] = 0.1
+    ref[:, I["max_tau"]] = np.where(comp == 0, 100.0, 400.0)  # component 1 is the harsh one
+    cand = ref.copy()
+    cand[comp == 0, I["max_tau"]] = 200.0  # twice the paper's on the mild component
+    from tuning.problem import ratios
+
+    pooled = ratios(C().stats(cand), C().stats(ref))
+    assert pooled["tau"] == pytest.approx(1.0)  # the pooled tail sees only component 1
+    robust = C().component_ratios(dict(pooled), cand, ref, comp)
+    assert robust["tau"] == pytest.approx(2.0) and robust["pooled"]["tau"] == pytest.approx(1.0)
+    assert C().component_ratios(dict(pooled), cand, ref, np.zeros(n, int)) == pooled
