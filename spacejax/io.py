@@ -236,6 +236,14 @@ def load_gains(path) -> SMFTCGains:
     see :func:`resolve_gains`)."""
     path = resolve_gains(path)
     data = read_gains_document(path)
+    if isinstance(data, dict) and data.get("goals_met") is False:  # a tuner's file (tuning.report)
+        import warnings
+
+        missed = data.get("goals_missed")
+        where = "; ".join(f"{k}: {', '.join(map(str, v))}" for k, v in missed.items()) \
+            if isinstance(missed, dict) and missed else "see its report"
+        warnings.warn(f"gains file {path!s}: the tuning run that wrote it missed its goals "
+                      f"({where}); goals_met is false", UserWarning, stacklevel=2)
     if isinstance(data, dict) and isinstance(data.get("gains"), dict):
         data = data["gains"]
     names = [f.name for f in dataclasses.fields(SMFTCGains)]

@@ -251,3 +251,23 @@ def test_ratio_constraints_hold_on_every_mixture_component():
     robust = C().component_ratios(dict(pooled), cand, ref, comp)
     assert robust["tau"] == pytest.approx(2.0) and robust["pooled"]["tau"] == pytest.approx(1.0)
     assert C().component_ratios(dict(pooled), cand, ref, np.zeros(n, int)) == pooled
+
+
+def test_a_gains_file_that_missed_its_goals_warns_when_loaded(tmp_path):
+    import warnings
+
+    import spacejax as sj
+    from tuning.gainsfile import load_document
+
+    doc = dict(load_document("default"), goals_met=False,
+               goals_missed={"held-out": ["success"], "faults": ["itae", "tau"]})
+    p = tmp_path / "missed.json"
+    p.write_text(json.dumps(doc))
+    with pytest.warns(UserWarning, match=r"missed its goals \(held-out: success; faults: itae, tau\)"):
+        g = sj.load_gains(str(p))
+    assert g == sj.load_gains("default")
+    doc["goals_met"] = True
+    p.write_text(json.dumps(doc))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sj.load_gains(str(p))  # met: no warning
