@@ -146,9 +146,10 @@ class GateSettings:
     seed: int = 4242
 
     def validate(self):
-        if self.estimator not in ESTIMATORS:
+        names = [x.strip() for x in str(self.estimator).split(",")]
+        if not all(x in ESTIMATORS for x in names) or len(set(names)) != len(names):
             raise ValueError(f"--estimator {self.estimator!r} is invalid: must be one of "
-                             f"{', '.join(ESTIMATORS)}")
+                             f"{', '.join(ESTIMATORS)} (or several, comma-separated)")
         for name, v, lo in (("--n", self.n, 4), ("--draws", self.draws, 4),
                             ("--directions", self.directions, 1)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
@@ -181,7 +182,7 @@ class GateSettings:
         return self
 
     def cost(self) -> float:
-        """Rollouts per scenario of one gradient estimate."""
+        """Rollouts per scenario of one gradient estimate (one estimator)."""
         smooth = 2 * self.directions
         return {"tanh": GRAD_COST, "ste": GRAD_COST, "smooth": smooth,
                 "mixed": GRAD_COST + smooth}[self.estimator]
@@ -247,10 +248,13 @@ def run_gate(theta, delta, gs: GateSettings, *, goals=None, devices=None, log=No
     settings = RolloutSettings(t_final=float(gs.t_final), dt=float(gs.dt), dtype=gs.dtype)
     cfg = TuneConfig(t_final=float(gs.t_final), dt=float(gs.dt), dist=scaled_dist(gs.t_final))
     paper = from_gains(sj.paper_gains(), delta).theta
-    rng = np.random.default_rng(gs.seed)
     fd = {h: [] for h in gs.steps}
     fd_obj = {h: [] for h in gs.steps}
-    est, est_obj, t_est = [], [], 0.0
+    names = [x.strip() for x in gs.estimator.split(",")]
+    est = {e: [] for e in names}
+    est_obj = {e: [] for e in names}
+    t_est = {e: 0.0 for e in names}
+    rngs = {e: np.random.default_rng(gs.seed) for e in names}  # the same directions for each
     for d in range(gs.draws):
         log(f"draw {d + 1}/{gs.draws}: {gs.n} scenarios (seed {gs.seed + d}) ...")
         batch = sample_batch(cfg, gs.seed + d, gs.n)
@@ -274,16 +278,23 @@ def run_gate(theta, delta, gs: GateSettings, *, goals=None, devices=None, log=No
                 k += 2
             fd[h].append(g)
             fd_obj[h].append(go)
-        t0 = time.perf_counter()
-        e = _estimate(gs.estimator, theta, batch, delta, settings, goals, gs, rng, devices)
-        t_est += time.perf_counter() - t0
-        est.append(e)
-        est_obj.append(objective_grad(s0, e, ref, goals))
+        for name in names:
+            t0 = time.perf_counter()
+            e = _estimate(name, theta, batch, delta, settings, goals, gs, rngs[name], devices)
+            t_est[name] += time.perf_counter() - t0
+            est[name].append(e)
+            est_obj[name].append(objective_grad(s0, e, ref, goals))
     mean_se = lambda xs: (np.mean(xs, axis=0), np.std(xs, axis=0, ddof=1) / math.sqrt(len(xs)))
     fdm = {h: mean_se(fd[h]) for h in gs.steps}
     fdo = {h: np.mean(fd_obj[h], axis=0) for h in gs.steps}
-    em, es = mean_se(est)
-    eo = np.mean(est_obj, axis=0)
+    gates = [_verdict(name, dataclasses.replace(gs, estimator=name), fdm, fdo,
+                      mean_se(est[name]), np.mean(est_obj[name], axis=0), t_est[name] / gs.draws)
+             for name in names]
+    return gates[0] if len(gates) == 1 else gates
+
+
+def _verdict(name, gs, fdm, fdo, est_mse, eo, wall) -> dict:
+    em, es = est_mse
     h_ref = max(gs.steps)
     rows, mismatches = [], []
     for a, stat in enumerate(STATS):
@@ -302,13 +313,13 @@ def run_gate(theta, delta, gs: GateSettings, *, goals=None, devices=None, log=No
     a, b = eo[free], fdo[h_ref][free]
     cos = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b))) if np.linalg.norm(a) * np.linalg.norm(b) > 0 else float("nan")
     passed = (not mismatches) and math.isfinite(cos) and cos >= 0.9
-    return {"estimator": gs.estimator, "settings": dataclasses.asdict(gs), "rows": rows,
+    return {"estimator": name, "settings": dataclasses.asdict(gs), "rows": rows,
             "objective": {"estimator": [float(x) for x in eo],
                           "fd": {f"{h:g}": [float(x) for x in fdo[h]] for h in gs.steps},
                           "cosine": cos},
             "mismatches": mismatches, "passed": bool(passed),
             "cost_rollouts_per_scenario": gs.cost(),
-            "cost_rollouts": gs.cost() * gs.n, "estimator_wall_s": t_est / gs.draws}
+            "cost_rollouts": gs.cost() * gs.n, "estimator_wall_s": wall}
 
 
 def markdown(gate: dict) -> str:
@@ -468,15 +479,17 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_enable_x64", True)
     log = (lambda m: None) if a.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
-    gate = run_gate(theta, delta, gs, log=log)
-    gate["at"] = label
-    print(f"fidelity gate at {label}: estimator {gs.estimator}, {gs.draws} draws of {gs.n} "
-          f"scenarios, {gs.t_final:g} s ({gs.dtype})")
-    print(markdown(gate), end="")
+    gates = run_gate(theta, delta, gs, log=log)
+    gates = gates if isinstance(gates, list) else [gates]
+    for gate in gates:
+        gate["at"] = label
+        print(f"fidelity gate at {label}: estimator {gate['estimator']}, {gs.draws} draws of "
+              f"{gs.n} scenarios, {gs.t_final:g} s ({gs.dtype})")
+        print(markdown(gate))
     if a.out is not None:
         from spacejax.io import write_json
 
-        write_json(a.out, gate)
+        write_json(a.out, gates if len(gates) > 1 else gates[0])
     return 0
 
 
