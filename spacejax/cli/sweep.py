@@ -448,7 +448,7 @@ def _run(a, dist, gains, controller, notes) -> int:
             os.remove(path)
     try:
         store = a.store = ChunkStore(chunks, sweep_tools.manifest(a, _manifest(config)), resume=a.resume,
-                                     index=scenarios.index, block=min(a.chunk_size, a.n))
+                                     index=scenarios.index, block=min(a.chunk_size, len(scenarios)))
     except DamagedChunks as e:
         ks = ",".join(str(k) for k in e.blocks)
         print(error_line(PROG, e).replace("remove them and resume; only they are computed "
