@@ -117,10 +117,14 @@ def check_out(out: str, *, force: bool, resume: bool, lock: str | None = None):
         os.remove(probe)
     except OSError as e:
         raise UsageError(f"--out {out}: cannot write there ({e.strerror})") from None
+    lock_file = os.path.join(out, DirLock.NAME)
+    existed = os.path.exists(lock_file)
     held = lock_out(out, lock) if lock else None
     if not resume and not force and [f for f in os.listdir(out) if f != DirLock.NAME]:
         if held is not None:
             held.release()
+            if not existed:  # leave the folder as it was
+                os.remove(lock_file)
         raise UsageError(f"--out {out}: directory exists and is not empty (use --force to "
                          f"overwrite this command's outputs or --resume to continue)")
     return held

@@ -93,6 +93,13 @@ def _parser():
                         "with the same shapes and flags skips most of the ~3 s compile")
     p.add_argument("--allow-fma", action="store_true",
                    help="FMA code: the default now (kept for old scripts)")
+    add_distribution_arguments(p)
+    sweep_tools.add_arguments(p)
+    return p
+
+
+def add_distribution_arguments(p) -> None:
+    """The scenario-distribution options (read back by :func:`_distribution`)."""
     d = ScenarioDistribution()
     g = p.add_argument_group("scenario distribution")
     g.add_argument("--p-fail", help=f"P(0, 1, 2 joints fail), e.g. 0.1,0.4,0.5 (default "
@@ -111,8 +118,6 @@ def _parser():
     g.add_argument("--v0", dest="v0_max", metavar="MAX", type=float, default=None,
                    help="sample SMFTC's initial v0 ~ U[-MAX, MAX] per joint and scenario "
                         "(default: the controller's (0.1, 0.1) for all)")
-    sweep_tools.add_arguments(p)
-    return p
 
 
 def _distribution(a) -> ScenarioDistribution:
@@ -325,6 +330,10 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] in sweep_tools.SUBCOMMANDS:  # plan, rerun, merge
         return sweep_tools.subcommand(argv)
+    if argv and argv[0] == "reliability":  # rare failure probabilities (issue 26)
+        from .reliability import main as reliability_main
+
+        return reliability_main(argv[1:])
     _interrupt.install()  # Ctrl-C is a flag from here on (spacejax/_interrupt.py)
     try:
         a = _parse(argv)

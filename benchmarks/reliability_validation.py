@@ -1,0 +1,128 @@
+"""Validation of spacejax.reliability against brute-force Monte Carlo (docs/reliability.md).
+
+    python -m benchmarks.reliability_validation --brute runs/brute6 --out benchmarks/results/reliability_validation.json
+
+``--brute`` is the folder of a plain sweep of the same distribution and horizon, e.g.
+
+    python -m spacejax.sweep --out runs/brute6 --n 1000000 --t-final 6 --onset-min 1 \\
+        --onset-max 3 --worst 0 --chunk-size 4096
+
+(its chunks are read, so an interrupted sweep counts what it finished). For every case
+(requirement) and method, the estimator runs ``--seeds`` times with ``--budget`` rollouts;
+the JSON holds the brute-force count with its exact 95 % interval, every estimate with its
+interval, and the spread and the coverage of the estimator's own intervals.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+CASES = ("max_tau<=560", "rms_post<=0.45")
+DIST = dict(onset_min=1.0, onset_max=3.0)
+T_FINAL = 6.0
+
+
+def brute_force(folder: str, cases) -> dict:
+    from spacejax.metrics import Metrics
+    from spacejax.requirements import margin_of_metrics, parse_requirement
+    from spacejax.signoff import clopper_pearson_upper
+
+    files = sorted(glob.glob(os.path.join(folder, "chunks", "chunk_*.npz")))
+    if not files:
+        raise SystemExit(f"--brute {folder}: no chunks/chunk_*.npz there")
+    out = {}
+    parts = []
+    for f in files:
+        with np.load(f) as z:
+            parts.append(Metrics(**{k: z[k] for k in Metrics._fields}))
+    m = Metrics(*[np.concatenate([getattr(p, k) for p in parts]) for k in Metrics._fields])
+    n = len(m.status)
+    for text in cases:
+        r = parse_requirement(text)
+        margin = margin_of_metrics(r, m, np)
+        k = int(np.sum(margin < 0 if r.op in ("<=", ">=") else margin <= 0))
+        lo = 0.0 if k == 0 else 1 - clopper_pearson_upper(n - k, n, 0.975)
+        out[text] = {"n": n, "failures": k, "p": k / n, "interval": [lo, clopper_pearson_upper(
+            k, n, 0.975)]}
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.reliability_validation")
+    p.add_argument("--brute", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--budget", type=int, default=10_000)
+    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--methods", default="subset,form-is,cross-entropy")
+    p.add_argument("--seeds-other", type=int, default=3,
+                   help="seeds for the methods after the first")
+    p.add_argument("--summary-only", action="store_true",
+                   help="re-read --brute and re-summarise the runs already in --out")
+    a = p.parse_args(argv)
+    if a.summary_only:
+        with open(a.out) as fh:
+            doc = json.load(fh)
+        doc["brute_force"] = brute_force(a.brute, CASES)
+        with open(a.out, "w") as fh:
+            json.dump(summarise(doc), fh, indent=1)
+        for row in summarise(doc)["table"]:
+            print(json.dumps(row))
+        return 0
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import spacejax as sj
+    from spacejax.reliability import failure_probability
+
+    doc = {"t_final": T_FINAL, "distribution": DIST, "budget": a.budget,
+           "brute_force": brute_force(a.brute, CASES), "runs": []}
+    dist = sj.ScenarioDistribution(**DIST)
+    methods = a.methods.split(",")
+    for case in CASES:
+        for mi, method in enumerate(methods):
+            for seed in range(a.seeds if mi == 0 else a.seeds_other):
+                t0 = time.perf_counter()
+                r = failure_probability(case, dist, "smftc", method=method, budget=a.budget,
+                                        t_final=T_FINAL, seed=seed)
+                row = {"case": case, "method": method, "seed": seed, "estimate": r.estimate,
+                       "interval": list(r.interval), "rel_std_error": r.rel_std_error,
+                       "runs": r.runs, "n_failures": r.n_failures, "wall_s":
+                       time.perf_counter() - t0, "message": r.message}
+                doc["runs"].append(row)
+                print(json.dumps(row), file=sys.stderr, flush=True)
+                with open(a.out, "w") as fh:
+                    json.dump(summarise(doc), fh, indent=1)
+    return 0
+
+
+def summarise(doc: dict) -> dict:
+    """Per case and method: median, spread (min, max), median relative SE, coverage of the
+    brute-force probability by the estimator's intervals, and whether the median estimate
+    lies in the brute-force interval."""
+    table = []
+    keys = sorted({(r["case"], r["method"]) for r in doc["runs"]})
+    for case, method in keys:
+        rows = [r for r in doc["runs"] if r["case"] == case and r["method"] == method]
+        est = np.array([r["estimate"] for r in rows])
+        bf = doc["brute_force"][case]
+        cover = np.mean([r["interval"][0] <= bf["p"] <= r["interval"][1] for r in rows])
+        inside = np.mean([bf["interval"][0] <= r["estimate"] <= bf["interval"][1] for r in rows])
+        table.append({"case": case, "method": method, "seeds": len(rows),
+                      "median": float(np.median(est)), "min": float(est.min()),
+                      "max": float(est.max()),
+                      "median_rel_se": float(np.median([r["rel_std_error"] for r in rows])),
+                      "median_runs": float(np.median([r["runs"] for r in rows])),
+                      "coverage": float(cover), "inside_brute_interval": float(inside),
+                      "median_wall_s": float(np.median([r["wall_s"] for r in rows]))})
+    return {**doc, "table": table}
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,163 @@
+"""spacejax.reliability: the estimators on analytic limit states with known probability
+(FORM is exact for a linear g), the design-point search against the analytic u*, two
+failure regions, determinism, the standard-space map against the sampler's distribution,
+and the command line's bad input."""
+
+import math
+
+import numpy as np
+import pytest
+
+import spacejax as sj
+from spacejax import reliability as R
+from spacejax.cli import sweep as sweep_cli
+
+
+def _phi_tail(beta):
+    return 0.5 * math.erfc(beta / math.sqrt(2))
+
+
+class Linear:
+    """g(u) = beta - a.u / |a| per configuration (a dict config index -> (beta, a)); other
+    configurations never fail. Failure probability sum_c P(c) Phi(-beta_c)."""
+
+    def __init__(self, dist, per_config):
+        self.dist, self.configs, self.runs = dist, R.configurations(dist), 0
+        self.per = {c: (b, np.asarray(a, float) / np.linalg.norm(a))
+                    for c, (b, a) in per_config.items()}
+
+    def _g(self, u, cfg):
+        g = np.full(len(u), 10.0)
+        for c, (b, a) in self.per.items():
+            sel = np.asarray(cfg) == c
+            g[sel] = b - u[sel] @ a
+        return g
+
+    def margins(self, u, cfg):
+        self.runs += len(u)
+        return self._g(np.asarray(u), cfg)[:, None], None
+
+    def value(self, u, cfg):
+        return self.margins(u, cfg)[0][:, 0]
+
+    def gradient(self, u, cfg, binding=None):
+        self.runs += len(u) * (R.D + 1)
+        grad = np.zeros((len(u), R.D))
+        for c, (b, a) in self.per.items():
+            grad[np.asarray(cfg) == c] = -a
+        return self._g(np.asarray(u), cfg), grad
+
+
+ONE = sj.ScenarioDistribution(p_fail=(0.0, 1.0, 0.0), p_joint1=1.0, p_ramp=0.0)
+A = np.zeros(R.D)
+A[[0, 3, 7]] = (1.0, 2.0, -1.0)
+
+
+@pytest.mark.parametrize("method", ["subset", "form-is", "cross-entropy"])
+def test_linear_limit_state_estimate_matches_phi_minus_beta(method):
+    beta = 3.5  # P = 2.33e-4
+    ls = Linear(ONE, {0: (beta, A)})
+    r = R.estimate(ls, method=method, budget=20_000, seed=1)
+    p = _phi_tail(beta)
+    assert r.interval[0] <= p <= r.interval[1], (r.estimate, r.interval, p)
+    assert r.rel_std_error < 0.3
+    assert r.runs <= 20_000
+
+
+def test_gradient_design_point_lands_on_the_analytic_one():
+    beta = 3.0
+    ls = Linear(ONE, {0: (beta, A)})
+    r = R.estimate(ls, method="form-is", budget=5_000, seed=0)
+    u_star = beta * A / np.linalg.norm(A)
+    np.testing.assert_allclose(r.design[0]["u"], u_star, atol=1e-6)
+    assert r.design[0]["beta"] == pytest.approx(beta, abs=1e-6)
+
+
+def test_two_failure_regions_are_both_found():
+    """Faults on either joint: two configurations, each with its own failure region; one
+    design point would miss half of the probability."""
+    dist = sj.ScenarioDistribution(p_fail=(0.0, 1.0, 0.0), p_joint1=0.5, p_ramp=0.0)
+    b1, b2 = 3.2, 3.4
+    a2 = np.zeros(R.D)
+    a2[[1, 9]] = (-1.0, 1.0)
+    ls = Linear(dist, {0: (b1, A), 1: (b2, a2)})
+    names = [c.name for c in ls.configs]
+    assert names == ["joint 1 step", "joint 2 step"]
+    p = 0.5 * _phi_tail(b1) + 0.5 * _phi_tail(b2)
+    r = R.estimate(ls, method="form-is", budget=20_000, seed=3)
+    assert [round(d["beta"], 6) for d in r.design] == [b1, b2]
+    assert r.interval[0] <= p <= r.interval[1]
+    assert r.estimate > 0.75 * p  # not the half a single design point would give
+
+
+def test_same_seed_same_bits():
+    a = R.estimate(Linear(ONE, {0: (3.0, A)}), method="subset", budget=3_000, seed=7)
+    b = R.estimate(Linear(ONE, {0: (3.0, A)}), method="subset", budget=3_000, seed=7)
+    assert a.to_dict() == b.to_dict()
+
+
+def test_no_failure_gives_an_upper_bound_not_zero():
+    r = R.estimate(Linear(ONE, {}), method="subset", budget=2_000, seed=0)
+    assert r.estimate == 0 and r.n_failures == 0
+    assert 0 < r.interval[1] < 0.01 and "P <" in r.message
+
+
+def test_configurations_sum_to_one_and_the_standard_space_gives_the_distribution():
+    from scipy import stats
+
+    d = sj.ScenarioDistribution(lam_hat0_min=0.5, lam_hat0_max=1.5, v0_max=0.2)
+    cs = R.configurations(d)
+    assert sum(c.prob for c in cs) == pytest.approx(1.0, abs=1e-12)
+    rng = np.random.default_rng(0)
+    u = rng.standard_normal((2000, R.D))
+    sc = R.scenarios_from_normals(u, (True, True), (True, False), d)
+    ref = sj.sample_scenarios(0, 2000, sj.ScenarioDistribution(
+        p_fail=(0, 0, 1), p_ramp=0.0, lam_hat0_min=0.5, lam_hat0_max=1.5, v0_max=0.2)).numpy()
+    for name, x, y in (("lam", sc.fault.lam, ref.fault.lam),
+                       ("t_fault", sc.fault.t_fault, ref.fault.t_fault),
+                       ("amplitude", sc.reference.amplitude, ref.reference.amplitude),
+                       ("omega", sc.reference.omega, ref.reference.omega),
+                       ("m2", sc.robot.m2, ref.robot.m2), ("q0", sc.x0.q, ref.x0.q),
+                       ("lam_hat0", sc.lam_hat0, ref.lam_hat0), ("v0", sc.v0, ref.v0)):
+        for j in range(np.ndim(x)):
+            xs = np.asarray(x, float).reshape(len(u), -1)[:, j if np.ndim(x) > 1 else 0]
+            ys = np.asarray(y, float).reshape(len(u), -1)[:, j if np.ndim(x) > 1 else 0]
+            if np.ptp(ys) == 0:
+                assert np.ptp(xs) == 0, name
+                continue
+            assert stats.ks_2samp(xs, ys).pvalue > 1e-3, (name, j)
+    assert (np.asarray(sc.fault.ramp)[:, 1] == 0).all() and (np.asarray(sc.fault.ramp)[:, 0] > 0).all()
+
+
+@pytest.mark.parametrize("args, what", [
+    (["--require", "torque<=3"], "unknown"),
+    (["--require", "max_tau<=300", "--budget", "10"], "--budget"),
+    (["--require", "max_tau<=300", "--confidence", "1.5"], "--confidence"),
+    (["--require", "max_tau=<300"], "operator"),
+])
+def test_reliability_cli_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, what):
+    out = tmp_path / "r"
+    rc = sweep_cli.main(["reliability", "--out", str(out), *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and what in err[0], err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_reliability_cli_on_the_simulator_writes_its_outputs(tmp_path, capsys):
+    """A requirement most scenarios fail, and one none fails: both say so (exit 2); a
+    moderate one gives an estimate, its interval and the figures."""
+    base = ["reliability", "--t-final", "1", "--onset-min", "0.2", "--onset-max", "0.5",
+            "--budget", "1000", "--quiet"]
+    out = tmp_path / "a"
+    assert sweep_cli.main(base + ["--require", "max_tau<=1e5", "--out", str(out)]) == 2
+    assert "no scenario failed" in capsys.readouterr().err
+    assert (out / "reliability.json").exists()
+    out = tmp_path / "b"
+    assert sweep_cli.main(base + ["--require", "rms<=1e-6", "--out", str(out)]) == 2
+    assert "every one of the first" in capsys.readouterr().err
+    out = tmp_path / "c"
+    assert sweep_cli.main(base + ["--require", "max_tau<=40", "--out", str(out)]) == 0
+    assert "P(fail) =" in capsys.readouterr().out
+    for f in ("reliability.json", "convergence.png", "design_point.png"):
+        assert (out / f).exists(), f
