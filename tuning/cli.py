@@ -34,7 +34,7 @@ _GOAL_FLAGS = [("--goal-itae", "itae"), ("--min-success", "success"), ("--max-ta
 _CONFIG_FLAGS = ("method", "budget", "population", "minibatch", "train_set", "sigma0", "lr",
                  "mu", "split", "t_final", "dt", "dtype", "seed", "holdout", "holdout_seed",
                  "delta_scenarios", "v0_max", "objective", "group_min", "mixture", "select_set",
-                 "member_margin", "robustness")
+                 "member_margin", "components", "robustness")
 
 
 def parser():
@@ -103,6 +103,10 @@ def parser():
     r.add_argument("--member-margin", type=float, default=None,
                    help=f"with --mixture: margin of the ratio constraints on each shifted member "
                         f"(default {d.member_margin:g}: the goals themselves)")
+    from .config import COMPONENTS
+
+    r.add_argument("--components", choices=COMPONENTS, default=None,
+                   help=f"with --mixture: where the ratio constraints hold (default {d.components})")
     r.add_argument("--robustness", type=int, default=None,
                    help=f"scenarios per shifted distribution in the report (default "
                         f"{d.robustness}; >= 1)")

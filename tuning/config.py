@@ -45,6 +45,8 @@ LAM_MARGIN = 0.1
 #: training counts a success below (1 - SUCCESS_MARGIN) x 1e-2 rad of last-window RMS error
 SUCCESS_MARGIN = 0.3
 V0_MAX = 0.2
+#: how a mixture's ratio constraints are split (TuneConfig.components)
+COMPONENTS = ("members", "base-shifted", "pooled")
 
 
 #: the largest budget accepted: 10^8 rollouts, about 1600 default runs (a day and more on
@@ -100,6 +102,9 @@ class TuneConfig:
       member_margin: with a mixture, the ratio constraints hold on every component; the
         shifted members' ratios are held to the goals tightened by this margin (None: each
         constraint's own margin, like the training distribution's).
+      components: with a mixture, the components the ratio constraints hold on: "members"
+        (the training distribution and each shifted member), "base-shifted" (the training
+        distribution and all shifted members together), or "pooled" (the whole batch only).
       robustness: scenarios per shifted distribution in the report's robustness table.
     """
 
@@ -133,6 +138,7 @@ class TuneConfig:
     mixture: float = 0.0
     select_set: int = 0
     member_margin: float | None = 0.0
+    components: str = "members"
     robustness: int = 1000
 
     def __post_init__(self):
@@ -168,6 +174,9 @@ class TuneConfig:
                 self.member_margin, (int, float)) or not 0 <= self.member_margin < 1):
             raise ValueError(f"member_margin = {self.member_margin!r} is invalid: must be in "
                              f"[0, 1) or None")
+        if self.components not in COMPONENTS:
+            raise ValueError(f"components = {self.components!r} is invalid: must be one of "
+                             f"{', '.join(COMPONENTS)}")
         if self.select_set % self.minibatch:
             raise ValueError(f"select_set = {self.select_set} is invalid: must be a multiple of "
                              f"minibatch ({self.minibatch})")

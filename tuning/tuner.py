@@ -47,8 +47,19 @@ def training_set(config: TuneConfig, kind: str = "train"):
     seeds = c.mixture_seeds(kind)
     if not c.mixture:
         return sample_batch(c, seeds[0], n), np.zeros(n, int)
-    return mixture(c.distribution(), seeds, n, c.minibatch, c.mixture,
-                   base=base_fields(c), t_final=float(c.t_final))
+    sc, comp = mixture(c.distribution(), seeds, n, c.minibatch, c.mixture,
+                       base=base_fields(c), t_final=float(c.t_final))
+    return sc, constraint_groups(c, comp)
+
+
+def constraint_groups(config: TuneConfig, comp) -> np.ndarray:
+    """The mixture components the ratio constraints hold on (``TuneConfig.components``)."""
+    comp = np.asarray(comp, int)
+    if config.components == "base-shifted":
+        return (comp > 0).astype(int)
+    if config.components == "pooled":
+        return np.zeros_like(comp)
+    return comp
 
 
 def mixture_text(config: TuneConfig) -> str:
