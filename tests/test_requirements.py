@@ -222,3 +222,32 @@ def test_bad_confidence_named():
     for c in (0, 1, 1.5, -0.1, float("nan"), "x"):
         with pytest.raises(ValueError, match="confidence"):
             so.clopper_pearson_lower(3, 4, c)
+
+
+def test_docs_list_every_metric_with_its_unit():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "sweeps.md").read_text()
+    for name, (_, unit, _) in rq.METRICS.items():
+        row = [ln for ln in text.splitlines() if ln.startswith("| `") and f"`{name}`" in ln.split("|")[1]]
+        assert row, f"docs/sweeps.md has no metric row for {name}"
+        assert f"| {unit} |" in row[0], (name, unit, row[0])
+
+
+def test_margin_of_metrics_equals_evaluate_and_traces_in_jax():
+    import jax
+    import jax.numpy as jnp
+
+    c = _cols()
+    n = 5
+    fields = {f: (np.stack([c[f"{f}_1"], c[f"{f}_2"]], axis=1) if f"{f}_1" in c
+                  else np.asarray(c[f]) if f in c else np.zeros((n, 2) if f in rq.PER_JOINT else n))
+              for f in Metrics._fields}
+    m = Metrics(**fields)
+    for text in ("max_tau<=300", "max_tau_1>=5", "status==ok", "lam_settling_time<=5"):
+        r = rq.parse_requirement(text)
+        np.testing.assert_array_equal(rq.margin_of_metrics(r, m), rq.evaluate(r, c)[1])
+    r = rq.parse_requirement("max_tau<=300")
+    g = jax.grad(lambda t: rq.margin_of_metrics(r, m._replace(max_tau=t)).sum())(
+        jnp.asarray([[10.0, 20.0], [300.0, 100.0]]))
+    np.testing.assert_array_equal(g, [[0.0, -1.0], [-1.0, 0.0]])  # the worse joint's
