@@ -138,6 +138,7 @@ def _run(args, timeout=900):
                           capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.slow  # ~80 s under load (--durations, shared 2-core VM)
 def test_smoke_profile_end_to_end(tmp_path):
     """``python -m benchmarks.run --profile smoke`` (throughput, baselines): the Markdown
     table is printed, JSON + Markdown + PNG are written, nothing is overwritten without

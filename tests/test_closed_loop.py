@@ -113,6 +113,7 @@ def _scipy_ctc(pieces, t_eval):
 
 
 @pytest.mark.parametrize("case", ["5.1", "5.2"])
+@pytest.mark.slow  # ~25 s under load (--durations, shared 2-core VM)
 def test_ctc_matches_scipy_reference(case):
     x0 = sj.initial_state(ROBOT)
     np.testing.assert_allclose(np.asarray(x0.q), [0.0, 0.0, 1.0], atol=1e-15)
@@ -349,6 +350,7 @@ class _CompileCounter:
         jax.monitoring.unregister_event_duration_listener(self)
 
 
+@pytest.mark.slow  # ~19 s under load (--durations, shared 2-core VM)
 def test_no_recompile_for_new_values():
     def run_single(g, lam_hat0, v0, width, bounds, fault, dq):
         c = sj.smftc(g, lam_hat0=lam_hat0, v0=v0, sign="tanh", sign_width=width,

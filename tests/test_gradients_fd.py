@@ -42,6 +42,7 @@ def _loss(p):
 _loss_jit = jax.jit(_loss)
 
 
+@pytest.mark.slow  # ~50 s under load (--durations, shared 2-core VM)
 def test_rollout_gradient_matches_central_differences():
     p = jnp.asarray(P0)
     # the plant differs from the model (m2 = 2.5 vs the nominal), the fault ramps

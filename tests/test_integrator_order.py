@@ -14,6 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from scipy.integrate import solve_ivp
 
 import spacejax as sj
@@ -87,6 +88,7 @@ def _errors(controller, fault, dts, reference):
                      for dt in dts])
 
 
+@pytest.mark.slow  # ~29 s under load (--durations, shared 2-core VM)
 def test_plant_step_is_fourth_order_under_fixed_torque():
     ref = _scipy(_open_loop_rhs, T_CHECK)
     # the torque really moves the robot (far more than the errors measured below)
@@ -113,6 +115,7 @@ def _ctc_rhs(t, x, kp=10.0, kv=6.0):
     return np.concatenate([qd, np.linalg.solve(D, np.concatenate([[0.0], tau]) - hqd)])
 
 
+@pytest.mark.slow  # ~28 s under load (--durations, shared 2-core VM)
 def test_sampled_closed_loop_is_first_order():
     """The zero-order hold of the controller output dominates: error ~ dt."""
     ref = _scipy(_ctc_rhs, T_CHECK)

@@ -181,6 +181,7 @@ def test_every_metric_matches_hand_computation(case):
         assert np.isinf(settle[0]) and settle[1] == 0.0
 
 
+@pytest.mark.slow  # ~35 s under load (--durations, shared 2-core VM)
 def test_custom_window_and_metrics_only_agree_with_hand_computation():
     """window = 2.5 s (500 samples); metrics_only returns the same metrics."""
     controller, fault, _ = CASES["at_sample"]
@@ -201,6 +202,7 @@ def test_custom_window_and_metrics_only_agree_with_hand_computation():
             np.testing.assert_array_equal(a, b, err_msg=f)
 
 
+@pytest.mark.slow  # ~19 s under load (--durations, shared 2-core VM)
 def test_lam_band_moves_the_settling_time():
     """A wider band settles earlier; both compared with the hand computation."""
     controller, fault, _ = CASES["at_sample"]
@@ -241,6 +243,7 @@ def test_divergence_freezes_the_run_and_later_samples_do_not_count():
 # window, with lam_hat settling inside it
 # ---------------------------------------------------------------------------------------
 
+@pytest.mark.slow  # ~21 s under load (--durations, shared 2-core VM)
 def test_numpy_baseline_agrees_beyond_the_window():
     from benchmarks import baselines as bl
     from benchmarks import common as cm

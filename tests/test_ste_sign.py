@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import spacejax as sj
 from spacejax.controllers import ste_sign
@@ -15,6 +16,7 @@ def test_ste_sign_values_and_derivative():
     np.testing.assert_allclose(d, (1 - jnp.tanh(S / 0.05) ** 2) / 0.05, rtol=1e-12)
 
 
+@pytest.mark.slow  # ~165 s under load (--durations, shared 2-core VM)
 def test_ste_rollout_equals_hard_sign_and_has_gradient():
     robot = sj.paper_robot()
     run = lambda sign: sj.simulate(robot, sj.smftc(lam_hat0=(0.5, 0.8), sign=sign, sign_width=0.05),

@@ -177,6 +177,7 @@ _TWO_DEVICES = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # ~36 s under load (--durations, shared 2-core VM)
 def test_device_count_does_not_change_results(result, tmp_path):
     out = tmp_path / "two.npz"
     # XLA's default code generation (FMA on): every block runs through the same
@@ -255,6 +256,7 @@ def test_nan_means_not_applicable(result):
     assert list(r.worst(6, "lam_settling_time")) == [4, 5, 2, 0, 3, 1]
 
 
+@pytest.mark.slow  # ~18 s under load (--durations, shared 2-core VM)
 def test_resimulate_worst_gives_full_trajectories_with_the_sweep_metrics(result):
     w = result.worst(1)
     (traj,) = sw.resimulate(result.scenarios, w, "smftc", t_final=T, dt=DT, decimate=20)
@@ -359,6 +361,7 @@ def test_cli_bad_options_exit_2_with_one_line(argv, tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow  # ~62 s under load (--durations, shared 2-core VM)
 def test_cli_shards_over_requested_cpu_devices(tmp_path):
     # a fresh process: the host-device count must be set before JAX starts
     out = tmp_path / "o"
@@ -374,6 +377,7 @@ def test_cli_shards_over_requested_cpu_devices(tmp_path):
     assert sj.xla.SMALL_LOOP_FLAG in s["config"]["xla_flags"].split()
 
 
+@pytest.mark.slow  # ~173 s under load (--durations, shared 2-core VM)
 def test_cli_default_csv_is_byte_identical_across_chunks_devices_and_resimulates_exactly(tmp_path):
     """The sweep CLI's default (FMA code, 512-bit vectors where the CPU has them): the CSV
     is byte for byte the same for chunk sizes 5, 16, 37 on 1 and 2 host devices, and the
@@ -397,6 +401,7 @@ def test_cli_default_csv_is_byte_identical_across_chunks_devices_and_resimulates
     assert all(v == first for v in csvs.values()), [k for k, v in csvs.items() if v != first]
 
 
+@pytest.mark.slow  # ~86 s under load (--durations, shared 2-core VM)
 def test_cli_compile_cache_is_filled_and_changes_no_result(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     cache = tmp_path / "cache"
@@ -480,6 +485,7 @@ _INITIAL_STATE = textwrap.dedent("""
 
 @pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"),
                     reason="FMA-free code generation (--xla_cpu_max_isa=AVX) is x86 only")
+@pytest.mark.slow  # ~29 s under load (--durations, shared 2-core VM)
 def test_per_scenario_initial_state_is_simulate_with_that_controller():
     """Scenarios.lam_hat0 / v0 give, bit for bit, simulate(..., smftc(lam_hat0=..., v0=...))
     of that scenario (FMA-free code, so that batch shape cannot change the rounding)."""
@@ -642,6 +648,7 @@ def test_run_sweep_stops_when_asked_and_the_store_holds_what_is_done(tmp_path):
         ChunkStore(tmp_path / "c", {"what": "test"})
 
 
+@pytest.mark.slow  # ~17 s under load (--durations, shared 2-core VM)
 def test_short_sweep_warns_that_faults_fall_beyond_the_horizon():
     sc = sw.sample_scenarios(0, 8)  # onsets 5-20 s
     with pytest.warns(sw.ShortSweepWarning, match="t_final = 1 s"):
@@ -672,6 +679,7 @@ _ONE_ANSWER = textwrap.dedent("""
 
 @pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"),
                     reason="FMA-free code generation (--xla_cpu_max_isa=AVX) is x86 only")
+@pytest.mark.slow  # ~99 s under load (--durations, shared 2-core VM)
 def test_resimulate_and_trajectory_mode_reproduce_the_sweep_with_reproducible_code():
     """spacejax.xla.configure(reproducible=True), the documented easy path: a scenario's
     resimulated trajectory and simulate() in trajectory mode have the sweep's metrics, bit
@@ -704,6 +712,7 @@ def test_block_csv_writer_writes_the_text_of_a_row_by_row_dictwriter(result, tmp
     assert ref.count(b"\n") == len(result) + 1
 
 
+@pytest.mark.slow  # ~28 s under load (--durations, shared 2-core VM)
 def test_float64_without_x64_is_refused_not_run_in_float32():
     """Without jax_enable_x64 a float64 rollout would silently run in float32."""
     code = textwrap.dedent("""

@@ -134,6 +134,7 @@ def _batch(n=4):
         v0_max=0.2)).numpy()
 
 
+@pytest.mark.slow  # ~30 s under load (--durations, shared 2-core VM)
 def test_population_metrics_equal_simulate_with_each_scenarios_initial_state():
     b = _batch()
     delta = np.array([0.05, 0.08])
@@ -156,6 +157,7 @@ def test_population_metrics_equal_simulate_with_each_scenarios_initial_state():
     assert not np.allclose(population_metrics(th, b2, delta, settings, devices=1), out)
 
 
+@pytest.mark.slow  # ~48 s under load (--durations, shared 2-core VM)
 def test_tanh_jacobian_matches_central_differences_of_the_tanh_rollout():
     b = _batch(2)
     delta = np.array([0.05, 0.08])
@@ -213,6 +215,7 @@ def test_unwritable_out_is_refused_before_any_work():
     assert len(r.stderr.strip().splitlines()) == 1 and "/proc/spacejax-no-such-dir" in r.stderr
 
 
+@pytest.mark.slow  # ~36 s under load (--durations, shared 2-core VM)
 def test_resume_needs_a_checkpoint_and_a_corrupt_one_gets_one_line(tmp_path):
     out = tmp_path / "o"
     r = _cli(["--out", str(out), "--resume"])
@@ -301,6 +304,7 @@ def test_shipped_default_gains_load_and_carry_their_held_out_table():
 
 # --------------------------------------------------------------------------- hard sign
 
+@pytest.mark.slow  # ~193 s under load (--durations, shared 2-core VM)
 def test_differentiating_a_hard_sign_controller_warns_and_names_the_alternatives():
     import warnings
 

@@ -103,6 +103,7 @@ def test_phi_vanishes_for_the_nominal_model_at_zero_momentum():
         assert np.max(np.abs(np.asarray(sj.joint_model(robot, q, qd2).phi))) > 1e-4
 
 
+@pytest.mark.slow  # ~31 s under load (--durations, shared 2-core VM)
 def test_xi_comes_only_from_model_mismatch():
     nominal = sj.paper_robot()
     plant = sj.RobotParams(**{**{f: getattr(nominal, f) for f in
@@ -124,6 +125,7 @@ def test_xi_comes_only_from_model_mismatch():
     assert np.max(np.abs(xi_mis)) > 1e-3 and np.all(np.isfinite(xi_mis))
 
 
+@pytest.mark.slow  # ~71 s under load (--durations, shared 2-core VM)
 def test_batched_delta_estimate_is_the_max_of_xi_along_one_by_one_trajectories():
     """estimate_delta (batched trajectories, padded last batch) against xi_series on the
     trajectories of resimulate, scenario by scenario; and the floor."""
@@ -157,6 +159,7 @@ def test_batched_delta_estimate_is_the_max_of_xi_along_one_by_one_trajectories()
 # --------------------------------------------------------------------------- loss and gradients
 
 @pytest.mark.parametrize("mode", ["fwd", "rev"])
+@pytest.mark.slow  # ~48 s under load (--durations, shared 2-core VM)
 def test_loss_gradient_matches_central_differences(scen, mode):
     obj = objective(mode)
     obj.calibrate(theta0(), scen, 0.05)
@@ -180,6 +183,7 @@ def _single(robot, fault, ref, x0):
     return _Batch(one(robot), one(fault), one(ref), sj.PlantState(*one(tuple(x0))))
 
 
+@pytest.mark.slow  # ~42 s under load (--durations, shared 2-core VM)
 def test_gradient_finite_at_S_zero_and_with_active_projection():
     robot, ref = sj.paper_robot(), sj.paper_reference()
     _, qd_d0, _ = sj.reference.evaluate(ref, 0.0)
@@ -201,6 +205,7 @@ def test_gradient_finite_at_S_zero_and_with_active_projection():
 
 
 @pytest.mark.parametrize("sign", ["ste", "ste-step"])
+@pytest.mark.slow  # ~45 s under load (--durations, shared 2-core VM)
 def test_straight_through_sign_runs_the_true_sign_and_has_finite_gradients(scen, sign):
     g = to_gains(jnp.asarray(theta0()), jnp.asarray(DELTA))
     g = sj.SMFTCGains(**{k: float(getattr(g, k)) for k in GAIN_FIELDS})

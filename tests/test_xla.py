@@ -158,6 +158,7 @@ np.savez(sys.argv[1], **r.metrics._asdict())
 @pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"),
                     reason="FMA-free code generation (--xla_cpu_max_isa=AVX) is x86 only")
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.slow  # ~48 s under load (--durations, shared 2-core VM)
 def test_setting_does_not_change_results(tmp_path, dtype):
     """With FMA-free code (the sweep CLI's default) the one-function-per-loop code gives the
     same bits as XLA's default runtime; with FMA the two differ only in contraction."""
@@ -177,6 +178,7 @@ def test_setting_does_not_change_results(tmp_path, dtype):
     assert np.isfinite(out["on"]["rms_error"]).all()
 
 
+@pytest.mark.slow  # ~26 s under load (--durations, shared 2-core VM)
 def test_paper_cli_applies_its_setting(tmp_path):
     """python -m spacejax.paper calls xla.configure() itself (import spacejax does not)."""
     out = tmp_path / "p"
