@@ -431,3 +431,19 @@ def test_every_sampled_field_has_its_distribution_and_the_fields_are_independent
     assert stats.chisquare(counts, np.array(dd.p_fail) * n).pvalue > 1e-3
     one = failing.sum(axis=1) == 1
     assert stats.binomtest(int(failing[one, 0].sum()), int(one.sum()), 0.7).pvalue > 1e-3
+
+
+@pytest.mark.slow
+def test_a_full_disk_in_the_tuner_is_one_line(tmp_path, capsys, monkeypatch):
+    import tuning.tuner as tuner_mod
+    from tuning import cli as tuner_cli
+
+    def full(path, write, **kw):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(tuner_mod, "atomic_write", full)
+    out = tmp_path / "t"
+    rc = tuner_cli.main(["--quick", "--quiet", "--out", str(out)])
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.strip()]
+    assert rc == 1 and len(err) == 1, err
+    assert "disk full" in err[0] and "--resume" in err[0]
