@@ -27,6 +27,8 @@ COMMANDS = (
      "wall time and peak memory of the sweep CLI at 10^4 .. 10^6 scenarios (source checkout)"),
     ("python -m benchmarks.table_formats SWEEP_DIR", "benchmarks.table_formats",
      "CSV against Parquet for a sweep's per-scenario table: size, write and load times"),
+    ("python -m benchmarks.reliability_validation --brute DIR", "benchmarks.reliability_validation",
+     "rare-failure probability estimators against a brute-force Monte-Carlo sweep"),
 )
 
 DOCS = (
@@ -40,6 +42,7 @@ DOCS = (
     ("docs/sweeps.md", "python -m spacejax.sweep and spacejax.sweep"),
     ("docs/scaling.md", "several devices and hosts"),
     ("docs/tuning.md", "python -m tuning.optimize and the tuning package"),
+    ("docs/integrity.md", "what the tools guarantee about their outputs, and the tests"),
     ("docs/performance.md", "throughput, the XLA setting and how the rollout got there"),
     ("benchmarks/results/README.md", "the stored benchmark reports and which document cites each"),
 )

@@ -132,8 +132,16 @@ def _run_main(*args):
                           capture_output=True, text=True, timeout=300)
 
 
-def test_python_m_spacejax_lists_commands():
-    r = _run_main()
+@pytest.fixture(scope="module")
+def main_run():
+    """One ``python -m spacejax`` in a subprocess (the real entry point)."""
+    return _run_main()
+
+
+def test_python_m_spacejax_lists_commands(main_run, capsys):
+    from spacejax.__main__ import main
+
+    r = main_run
     assert r.returncode == 0, r.stderr
     out = r.stdout
     for cmd in ("python -m spacejax.paper", "python -m spacejax.sweep",
@@ -141,12 +149,15 @@ def test_python_m_spacejax_lists_commands():
         line = next((ln for ln in out.splitlines() if cmd in ln), None)
         assert line is not None, f"{cmd!r} not listed:\n{out}"
     assert "docs/api.md" in out and "examples/quickstart.ipynb" in out
-    assert _run_main("--help").stdout == out
+    assert main(["--help"]) == 0 and capsys.readouterr().out == out
 
 
-def test_python_m_spacejax_bad_argument():
-    r = _run_main("--bogus")
-    assert r.returncode == 2 and "spacejax: error:" in r.stderr and r.stdout == ""
+def test_python_m_spacejax_bad_argument(capsys):
+    from spacejax.__main__ import main
+
+    assert main(["--bogus"]) == 2
+    captured = capsys.readouterr()
+    assert "spacejax: error:" in captured.err and captured.out == ""
 
 
 def _entry_points():
@@ -164,7 +175,7 @@ def _entry_points():
     return found
 
 
-def test_python_m_spacejax_lists_every_command():
+def test_python_m_spacejax_lists_every_command(main_run):
     from spacejax.__main__ import COMMANDS
 
     listed = {module for _, module, _ in COMMANDS}
@@ -172,7 +183,7 @@ def test_python_m_spacejax_lists_every_command():
     assert {"spacejax.sweep", "spacejax.paper", "tuning.optimize", "tuning.gradcheck",
             "benchmarks.run"} <= set(entry), entry
     assert set(entry) <= listed, f"not listed by python -m spacejax: {set(entry) - listed}"
-    out = _run_main().stdout
+    out = main_run.stdout
     for cmd, module, _ in COMMANDS:
         assert cmd.startswith(f"python -m {module}") and cmd in out, cmd
 
