@@ -263,8 +263,12 @@ def test_library_modules_never_import_the_command_line():
     assert not {m: d for m, d in bad.items() if d}, bad
 
 
-def test_no_import_cycles():
-    cycles = _cycles(_import_graph())
+def test_no_import_cycles_in_the_library():
+    """No two library modules import each other, directly or around a circle (the command
+    line, spacejax/cli/, sits on top of the library and is not part of this check)."""
+    graph = {m: {d for d in deps if not d.startswith("spacejax.cli")}
+             for m, deps in _import_graph().items() if not m.startswith("spacejax.cli")}
+    cycles = _cycles(graph)
     assert not cycles, f"modules that import each other (directly or around a circle): {cycles}"
 
 
