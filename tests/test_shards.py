@@ -141,3 +141,9 @@ def test_three_shards_one_interrupted_and_resumed_merge_to_one_run_byte_for_byte
                        capture_output=True, text=True, timeout=600)
     assert m.returncode == 0, m.stderr[-2000:]
     _same_sweep(tmp_path / "whole", tmp_path / "m")
+    # a fresh process re-simulates from the merged folder alone, bit for bit
+    r = subprocess.run([sys.executable, "-m", "spacejax.sweep", "rerun", str(tmp_path / "m"),
+                        "--idx", "0,199,200,599"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.count("bit for bit: yes") == 4, r.stdout
