@@ -200,6 +200,8 @@ def _sentence(inputs, ranking, n, k, basis) -> str:
                 f"highest, at most {100 * max(rates):.1f} %){nxt}.")
     rho = d["rho_margin"][basis.split("margin of ", 1)[1]]
     what = "No scenario failed" if k == 0 else "Every scenario failed"
+    if rho is None or rho != rho:  # a constant margin (e.g. status): nothing correlates
+        return f"{what} ({n} scenarios); no input correlates with the {basis}."
     return (f"{what} ({n} scenarios); the input most correlated with the {basis} is "
             f"{top} (Spearman rho {rho:+.2f}).")
 

@@ -303,3 +303,28 @@ def test_every_recorded_dispersion_reaches_the_simulation(swept):
             if all(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
                    for a, b in zip(tr.metrics, base))]
     assert not same, f"changing {same} changed nothing"
+
+
+def test_drivers_without_failures_rank_by_the_tightest_margin():
+    rng = np.random.default_rng(2)
+    n = 500
+    cols = {"index": np.arange(n), "status": np.zeros(n, np.int32),
+            **{k: rng.uniform(size=n) for k in ("lam_1", "m2", "omega_1")}}
+    cols["max_tau_1"] = 10 + 50 * cols["m2"] + rng.uniform(size=n)
+    cols["max_tau_2"] = np.zeros(n)
+    reqs = parse_requirements(["max_tau<=100", "status==ok"])
+    ev = {r.text: evaluate(r, cols) for r in reqs}
+    passed = {"all": ev[reqs[0].text][0] & ev[reqs[1].text][0],
+              **{k: v[0] for k, v in ev.items()}}
+    d = failure_drivers(cols, reqs, passed, {k: v[1] for k, v in ev.items()},
+                        metrics=("max_tau",))
+    assert d["n_fail"] == 0 and d["basis"] == "margin of max_tau<=100"
+    assert d["ranking"][0] == "m2"
+    assert d["sentence"].startswith("No scenario failed (500 scenarios); the input most "
+                                    "correlated with the margin of max_tau<=100 is m2")
+    (st_only,) = parse_requirements(["status==ok"])  # a constant margin: nothing correlates
+    p, m = evaluate(st_only, cols)
+    d = failure_drivers(cols, [st_only], {"all": p, st_only.text: p}, {st_only.text: m},
+                        metrics=())
+    assert d["sentence"] == "No scenario failed (500 scenarios); no input correlates with " \
+                            "the margin of status==ok."

@@ -257,7 +257,6 @@ def report_md(s: dict, settings: dict, summary: dict) -> str:
     """The Markdown report of a sweep's sign-off section."""
     c = s["confidence"]
     pc = f"{100 * c:g} %"
-    d = settings.get("distribution") or {}
     L = ["# Monte-Carlo sign-off report", "",
          f"{settings.get('n')} scenarios, seed {settings.get('seed')}, controller "
          f"{settings.get('controller')}, horizon {settings.get('t_final')} s at dt "
@@ -321,7 +320,6 @@ def report_md(s: dict, settings: dict, summary: dict) -> str:
           f"{f.get('n', 0)} scenarios fail at least one requirement: `failures.csv` (index, "
           f"inputs, the requirements failed). Re-run any of them from this folder alone: "
           f"`{PROG} rerun OUT --idx I,J [--trajectory]`.", ""]
-    _ = d
     return "\n".join(L)
 
 
