@@ -46,7 +46,7 @@ class _AppendOver(argparse.Action):
 
 def add_arguments(p) -> None:
     """The sign-off options of the sweep parser."""
-    g = p.add_argument_group("sign-off (docs/sweeps.md#sign-off)")
+    g = p.add_argument_group("sign-off (docs/sweeps.md, Sign-off)")
     g.add_argument("--require", action=_AppendOver, default=None, metavar="EXPR",
                    help="requirement METRIC OP VALUE over the per-scenario metrics, e.g. "
                         "max_tau<=300, rms_post<=0.05, status==ok (repeatable; default: "
@@ -385,8 +385,8 @@ def _plan(argv) -> int:
     lb = clopper_pearson_lower(n - a.failures, n, c)
     print(f"{n} runs: with at most {a.failures} failure(s) among {n} runs the pass rate is "
           f">= {r:g} at {100 * c:g} % confidence (one-sided Clopper-Pearson; lower bound "
-          f"{lb:.6f} with {a.failures} failure(s); {n - 1} runs would give "
-          f"{clopper_pearson_lower(n - 1 - a.failures, n - 1, c):.6f})")
+          f"{lb:.7f} with {a.failures} failure(s); {n - 1} runs would give "
+          f"{clopper_pearson_lower(n - 1 - a.failures, n - 1, c):.7f})")
     print(n)
     return 0
 
