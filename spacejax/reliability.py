@@ -545,7 +545,7 @@ def estimate(ls: LimitState, *, method: str = "subset", budget: int = 10_000,
     start = ls.runs
     C = len(ls.configs)
     if method == "subset":
-        n_level = max(100, int(budget // 6))
+        n_level = max(100, int(budget // 5))
         est, se, nf, hist, _, levels, nearest = _subset(ls, rng, n_level, budget, confidence)
         zc = _z(confidence)
         msg = ""
@@ -654,12 +654,12 @@ def _discrete(ls, v):
 
 
 def _subset(ls: LimitState, rng, n_level: int, budget: int, confidence: float,
-            p0: float = 0.1, rho: float = 0.8):
+            p0: float = 0.1, rho: float = 0.6):
     """Subset simulation (Au & Beck 2001) in the full standard space (the 24 continuous
     inputs and 4 discrete ones): nested levels g <= b_1 > b_2 > ... > 0, each level's
     conditional samples from chains of preconditioned Crank-Nicolson moves
     (u' = rho u + sqrt(1 - rho^2) xi, which leave N(0, I) invariant, accepted when
-    g(u') <= b). The coefficient of variation counts each level's chain correlation
+    g(u') <= b; rho adapted step by step to an acceptance near 0.44). The coefficient of variation counts each level's chain correlation
     (Au & Beck eq. 29). Returns (estimate, std error, failures, history, runs, levels)."""
     W = D + 4
     u = rng.standard_normal((n_level, W))
@@ -700,6 +700,10 @@ def _subset(ls: LimitState, rng, n_level: int, budget: int, confidence: float,
             cg = np.where(acc, pg, cg)
             us.append(cu.copy())
             gs.append(cg.copy())
+            # adapt the move to an acceptance near 0.44 (Papaioannou et al. 2015): the
+            # correlation rho of the pCN move, in the spread sqrt(1 - rho^2)
+            spread = math.sqrt(1 - rho ** 2) * math.exp(0.5 * (acc.mean() - 0.44))
+            rho = math.sqrt(1 - min(max(spread, 0.05), 0.99) ** 2)
         u, g = np.concatenate(us), np.concatenate(gs)
         chains = np.stack(gs, axis=1)
     est = prob
