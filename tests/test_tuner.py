@@ -427,3 +427,19 @@ def test_tail_statistic_at_the_sizes_in_use(n):
     grads = search.batch_gradients(terms, jac, ref, g)
     lim = g.limits()["tau"]
     assert grads["tau"][1][0] == pytest.approx((n - (k + 1) / 2) / ref["tau_tail"] / lim, rel=1e-12)
+
+
+def test_gradient_method_with_smoothed_constraint_slopes_finds_the_toy_optimum():
+    """--grad-estimator mixed: the ITAE slope pathwise, the constraint slopes by antithetic
+    Gaussian smoothing of the values (8 direction pairs per step)."""
+    ctx = ToyContext(A)
+    budget = 8 * (16 + 25) * 400
+    method = search.make_method("gradient", np.zeros(N_THETA), budget=budget, population=8,
+                                seed=1, lr=0.02, mu=20.0, estimator="mixed")
+    res = search.run(method, ctx, budget)
+    assert res.key[0] == 0, res.ratios
+    assert res.theta[0] == pytest.approx(0.35, abs=0.02)
+    assert np.max(np.abs(res.theta[1:] - A[1:])) < 0.05, res.theta
+    with pytest.raises(ValueError, match="estimator = 'adam' is invalid"):
+        search.make_method("gradient", np.zeros(N_THETA), budget=1, population=8, seed=0,
+                           estimator="adam")

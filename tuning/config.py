@@ -105,6 +105,10 @@ class TuneConfig:
       components: with a mixture, the components the ratio constraints hold on: "members"
         (the training distribution and each shifted member), "base-shifted" (the training
         distribution and all shifted members together), or "pooled" (the whole batch only).
+      grad_estimator, directions, smooth_sigma: the gradient methods' slopes: "tanh"
+        (pathwise, every term), "mixed" (tanh for ITAE, antithetic Gaussian smoothing of the
+        true-sign values with ``directions`` pairs at scale ``smooth_sigma`` for the
+        constraints) or "smooth" (smoothing for every term); docs/tuning.md section 5.
       robustness: scenarios per shifted distribution in the report's robustness table.
     """
 
@@ -139,6 +143,9 @@ class TuneConfig:
     select_set: int = 0
     member_margin: float | None = 0.0
     components: str = "members"
+    grad_estimator: str = "tanh"
+    directions: int = 8
+    smooth_sigma: float = 0.1
     robustness: int = 1000
 
     def __post_init__(self):
@@ -174,6 +181,13 @@ class TuneConfig:
                 self.member_margin, (int, float)) or not 0 <= self.member_margin < 1):
             raise ValueError(f"member_margin = {self.member_margin!r} is invalid: must be in "
                              f"[0, 1) or None")
+        from .search import GradientAL
+
+        if self.grad_estimator not in GradientAL.ESTIMATORS:
+            raise ValueError(f"grad_estimator = {self.grad_estimator!r} is invalid: must be one "
+                             f"of {', '.join(GradientAL.ESTIMATORS)}")
+        _int("directions", self.directions, 1)
+        _pos("smooth_sigma", self.smooth_sigma)
         if self.components not in COMPONENTS:
             raise ValueError(f"components = {self.components!r} is invalid: must be one of "
                              f"{', '.join(COMPONENTS)}")

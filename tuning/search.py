@@ -373,7 +373,16 @@ class GradientAL:
     name = "gradient"
     CONSTRAINTS = ("tau", "chattering", "lam", "success")
 
-    def __init__(self, theta0, *, lr=0.05, mu=10.0, clip=1.0, seed=0):
+    ESTIMATORS = ("tanh", "mixed", "smooth")
+
+    def __init__(self, theta0, *, lr=0.05, mu=10.0, clip=1.0, seed=0, estimator="tanh",
+                 directions=8, sigma=0.1, fixed=FIXED):
+        if estimator not in self.ESTIMATORS:
+            raise ValueError(f"estimator = {estimator!r} is invalid: must be one of "
+                             f"{', '.join(self.ESTIMATORS)}")
+        self.estimator, self.directions, self.sigma = estimator, int(directions), float(sigma)
+        self.free = np.array([i for i in range(N_THETA) if i not in set(fixed)])
+        self.rng = np.random.default_rng(seed)
         self.theta = np.asarray(theta0, float).copy()
         self.lr, self.clip = float(lr), float(clip)
         self.tx = self._transform()
@@ -423,10 +432,16 @@ class GradientAL:
         import optax
 
         part = self.it % len(ctx.parts)
-        val, jac = ctx.grads(self.theta, part)
+        if self.estimator == "smooth":
+            val = ctx.values(self.theta[None], part)[0]
+            jac = np.zeros((len(val), len(TERMS), N_THETA))
+        else:
+            val, jac = ctx.grads(self.theta, part)
         rat, key = ctx.score(val, part)
         cand = Candidate(self.theta.copy(), rat, key, ctx.spent, self.name, part)
         parts = batch_gradients(val, jac, ctx.ref[part], ctx.goals)
+        if parts and self.estimator != "tanh":
+            parts = self._smoothed(ctx, part, parts)
         self.it += 1
         if not parts:
             self.skipped += 1
@@ -446,19 +461,57 @@ class GradientAL:
         return [cand]
 
 
+    def _smoothed(self, ctx, part, parts) -> dict:
+        """The constraint slopes (and with "smooth" the ITAE slope too) replaced by
+        antithetic Gaussian smoothing of the true-sign values on the same minibatch
+        (``directions`` pairs theta +- sigma u, u ~ N(0, I) over the searched entries):
+        unbiased for the smoothed true-sign constraint, where the tanh slopes of chattering
+        and torque have the wrong sign (docs/tuning.md section 5)."""
+        u = self.rng.standard_normal((self.directions, len(self.free)))
+        pts = []
+        for d in u:
+            for sg in (+1, -1):
+                t = self.theta.copy()
+                t[self.free] += sg * self.sigma * d
+                pts.append(t)
+        pts = np.stack(pts)
+        terms = np.concatenate([ctx.values(pts[i:i + ctx.population], part)
+                                for i in range(0, len(pts), ctx.population)])
+        vals = [batch_values(t, ctx.ref[part], ctx.goals) for t in terms]
+        names = [k for k in parts if k != "itae" or self.estimator == "smooth"]
+        out = dict(parts)
+        for k in names:
+            f = np.array([v.get(k, np.nan) for v in vals])
+            if not np.all(np.isfinite(f)):
+                continue  # keep the pathwise slope where a perturbed point has no value
+            diff = (f[0::2] - f[1::2]) / (2 * self.sigma)
+            g = np.zeros(N_THETA)
+            g[self.free] = diff @ u / self.directions
+            out[k] = (parts[k][0], g)
+        return out
+
+
+def batch_values(val, ref: dict, goals: Goals) -> dict:
+    """The values of :func:`batch_gradients` (log ITAE ratio and the constraints g <= 0)
+    without slopes."""
+    jac = np.zeros((len(val), len(TERMS), N_THETA))
+    return {k: v for k, (v, _) in batch_gradients(val, jac, ref, goals).items()}
+
+
 class Hybrid:
     """CMA-ES for ``split`` of the budget, then :class:`GradientAL` from its best point."""
 
     name = "hybrid"
 
     def __init__(self, theta0, *, budget, split=0.6, sigma0=0.3, population=10, seed=0,
-                 lr=0.03, mu=10.0):
+                 lr=0.03, mu=10.0, estimator="tanh", directions=8, sigma=0.1):
         self.cma = CMAES(theta0, sigma0=sigma0, population=population, seed=seed,
                          budget=split * budget)
         self.switch = split * budget
         self.grad = None
         self.best = None
-        self.kw = dict(lr=lr, mu=mu, seed=seed)
+        self.kw = dict(lr=lr, mu=mu, seed=seed, estimator=estimator, directions=directions,
+                       sigma=sigma)
 
     def center(self):
         return self.grad.center() if self.grad is not None else self.cma.center()

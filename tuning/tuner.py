@@ -134,8 +134,10 @@ class Tuner:
 
     def _make_method(self, theta0):
         c = self.config
-        kw = {"cmaes": dict(sigma0=c.sigma0), "random": {}, "gradient": dict(lr=c.lr, mu=c.mu),
-              "hybrid": dict(split=c.split, sigma0=c.sigma0, lr=c.lr, mu=c.mu)}[c.method]
+        est = dict(estimator=c.grad_estimator, directions=c.directions, sigma=c.smooth_sigma)
+        kw = {"cmaes": dict(sigma0=c.sigma0), "random": {},
+              "gradient": dict(lr=c.lr, mu=c.mu, **est),
+              "hybrid": dict(split=c.split, sigma0=c.sigma0, lr=c.lr, mu=c.mu, **est)}[c.method]
         return search.make_method(c.method, theta0, budget=c.budget, population=c.population,
                                   seed=c.seed, **kw)
 
