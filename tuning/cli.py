@@ -13,7 +13,8 @@ import os
 import sys
 import time
 
-from spacejax.cli.common import check_cpu_devices, check_out, error_line
+from spacejax.cli.common import (Interrupted, check_cpu_devices, check_out, error_line,
+                                 is_disk_full)
 
 PROG = "python -m tuning.optimize"
 CONFIG_FILE = "config.json"
@@ -280,7 +281,11 @@ def _outputs():
 
 
 def main(argv=None) -> int:
-    """CLI entry point; returns the exit status (2 for bad options, 130 on Ctrl-C)."""
+    """CLI entry point; returns the exit status (2 for bad options, 130 on Ctrl-C at any
+    phase, 1 for a full disk)."""
+    from spacejax import _interrupt
+
+    _interrupt.install()  # Ctrl-C is a flag from here on (spacejax/_interrupt.py)
     try:
         a = parser().parse_args(argv)
         if a.resume and a.force:
@@ -292,12 +297,38 @@ def main(argv=None) -> int:
         check_cpu_devices(a.cpu_devices, cores)
         if a.compile_cache is not None:  # a JAX option (not an XLA flag): may be set now
             a.compile_cache = xla.use_compile_cache(a.compile_cache)
-        check_out(a.out, force=a.force, resume=a.resume)
+        lock = check_out(a.out, force=a.force, resume=a.resume, lock=PROG)  # held to the end
     except ValueError as e:  # spacejax.cli.common.UsageError included
         print(error_line(PROG, e), file=sys.stderr)
         return 2
     except SystemExit as e:  # --help
         return int(e.code or 0)
+    if _interrupt.requested():
+        lock.release()
+        print(f"{PROG}: interrupted during start-up; nothing was written", file=sys.stderr)
+        return 130
+    try:
+        return _configure_and_run(a, config)
+    except Interrupted as e:
+        print(f"{PROG}: {e}; " + (f"the checkpoint in {a.out} continues with: {PROG} --out "
+                                  f"{a.out} --resume" if os.path.exists(os.path.join(
+                                      a.out, "state.pkl")) else "no checkpoint was written yet"),
+              file=sys.stderr)
+        return 130
+    except OSError as e:
+        if not is_disk_full(e):
+            raise
+        print(f"{PROG}: error: disk full writing {e.filename or a.out} ({e.strerror}): the "
+              f"last checkpoint in {a.out} is kept; free space, then continue with: {PROG} "
+              f"--out {a.out} --resume", file=sys.stderr)
+        return 1
+    finally:
+        lock.release()
+
+
+def _configure_and_run(a, config) -> int:
+    from spacejax import xla
+
     n_dev = a.cpu_devices or 1
     # before JAX starts: one function per rollout loop; one host device with a thread per
     # core unless --cpu-devices (spacejax.blocks); XLA's default (FMA) code: the
@@ -338,7 +369,7 @@ def _run(a, config, notes) -> int:
     log(f"  {len(jax.local_devices())} device(s); XLA: {notes}")
     try:
         tuner.run(None if a.quiet else Progress())
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Interrupted):
         print(f"{PROG}: interrupted at {tuner.ctx.spent:.0f}/{config.budget} rollouts; the "
               f"checkpoint in {out} continues with --resume", file=sys.stderr)
         return 130
