@@ -80,12 +80,23 @@ def test_objective_gradient_is_the_chain_rule_of_the_objective():
     (["--estimator", "adam"], "--estimator 'adam'"), (["--at", "README.md"], "--at README.md"),
     (["--at", "NOTHETA"], "not a tuned-gains file"), (["--gains", "no-such.json"], "no-such.json"),
 ])
-def test_gradcheck_bad_input_gets_one_line_and_exit_2(tmp_path, args, words):
+def test_gradcheck_bad_input_gets_one_line_and_exit_2(tmp_path, capsys, args, words):
     (tmp_path / "NOTHETA").write_text('{"gains": {"k11": 1}}')
     args = [str(tmp_path / a) if a == "NOTHETA" else a for a in args]
-    r = subprocess.run([sys.executable, "-m", "tuning.gradcheck"] + args, capture_output=True,
-                       text=True, cwd=ROOT, timeout=300)
-    assert r.returncode == 2, r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("python -m tuning.gradcheck: error:"), r.stderr
+    cwd = os.getcwd()
+    os.chdir(ROOT)  # README.md
+    try:
+        assert G.main(args) == 2
+    finally:
+        os.chdir(cwd)
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("python -m tuning.gradcheck: error:"), err
     assert words in lines[0], lines[0]
+
+
+def test_gradcheck_command_line_refuses_n_0_in_one_line():
+    r = subprocess.run([sys.executable, "-m", "tuning.gradcheck", "--n", "0"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        "python -m tuning.gradcheck: error: --n 0 is invalid: must be an integer >= 4"], r.stderr

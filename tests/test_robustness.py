@@ -203,15 +203,21 @@ def _cli(args):
     (["--gains", "NOTHETA"], "not a tuned-gains file"),
     (["--gains", "default", "--lam-bounds", "2,1"], "--lam-bounds"),
 ])
-def test_robustness_cli_bad_input_gets_one_line_and_exit_2(tmp_path, args, words):
+def test_robustness_cli_bad_input_gets_one_line_and_exit_2(tmp_path, capsys, args, words):
     (tmp_path / "BADJSON").write_text("{not json")
     (tmp_path / "NOTHETA").write_text(json.dumps({"gains": {"k11": 1.0}}))
     args = [str(tmp_path / a) if a in ("BADJSON", "NOTHETA", "NOFILE.json") else a for a in args]
-    r = _cli(args)
-    assert r.returncode == 2, r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("python -m tuning.robustness: error:"), r.stderr
+    assert R.main(args) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("python -m tuning.robustness: error:"), err
     assert words in lines[0], lines[0]
+
+
+def test_robustness_command_line_refuses_an_unknown_name_in_one_line():
+    r = _cli(["--gains", "default", "--distributions", "nope"])
+    assert r.returncode == 2, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "'nope'" in r.stderr, r.stderr
 
 
 def test_optimize_refuses_robustness_0_and_names_the_flag(tmp_path):
