@@ -44,7 +44,8 @@ def _same_sweep(a: Path, b: Path):
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
     root = tmp_path_factory.mktemp("shards")
-    assert sw.main(BASE + ["--out", str(root / "whole")]) == 0
+    whole = [a if a != "0" else "2" for a in BASE]  # --worst 2
+    assert sw.main(whole + ["--out", str(root / "whole")]) == 0
     for i in range(3):
         assert sw.main(BASE + ["--out", str(root / f"s{i}"), "--shard", f"{i}/3"]) == 0
     return root
@@ -56,11 +57,16 @@ def test_shards_merged_equal_one_run(shards, capsys):
     assert s1["shard"] == {"index": 1, "count": 3, "start": 21, "stop": 42}
     assert not (shards / "s1" / "scenarios.csv").exists()  # a shard writes its table only
     out = shards / "merged"
-    rc = sw.main(["merge", str(out)] + [str(shards / f"s{i}") for i in (2, 0, 1)])  # any order
+    rc = sw.main(["merge", str(out), "--worst", "2"]
+                 + [str(shards / f"s{i}") for i in (2, 0, 1)])  # any order
     cap = capsys.readouterr()
     assert rc == 0, cap.err
     assert "merged 3 shards: 64 scenarios" in cap.out
     _same_sweep(shards / "whole", out)
+    w, m = (json.loads((d / "summary.json").read_text())["worst"] for d in (shards / "whole", out))
+    assert w == m and len(m["cases"]) == 2 and all(c["resim_metrics_equal"] for c in m["cases"])
+    assert (out / "worst_trajectories.npz").read_bytes() == \
+        (shards / "whole" / "worst_trajectories.npz").read_bytes()
 
 
 def test_a_shard_smaller_than_the_chunk_size_has_the_whole_runs_rows(shards, tmp_path):

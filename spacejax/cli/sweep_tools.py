@@ -560,7 +560,18 @@ def _merge(argv) -> int:
     p.add_argument("--no-csv", action="store_true")
     p.add_argument("--no-npz", action="store_true")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--worst", type=int, default=0,
+                   help="worst cases to re-simulate, as the sweep's --worst (default 0)")
+    p.add_argument("--worst-key", default="rms_error_post",
+                   help="metric ranking the worst cases (default rms_error_post)")
     a = p.parse_args(argv)
+    from ..metrics import Metrics
+
+    if a.worst < 0:
+        raise UsageError(f"--worst {a.worst} is invalid: must be >= 0")
+    if a.worst_key not in Metrics._fields:
+        raise UsageError(f"--worst-key {a.worst_key!r} is invalid: must be one of "
+                         f"{', '.join(Metrics._fields)}")
     t0 = time.perf_counter()
     parts = {}
     first = None
@@ -632,12 +643,33 @@ def _write_merged(a, res, meta, doc, reqs, conf, t0, shard_dirs) -> int:
     t_written = time.perf_counter()
     save_figure(figure_histograms(res), os.path.join(out, "histograms.png"))
     files += so["files"] + ["histograms.png", "summary.json"]
+    figures = {"histograms": "histograms.png",
+               **({"drivers": "drivers.png"} if "drivers.png" in so["files"] else {})}
+    worst = res.worst(a.worst, a.worst_key)
+    worst_info = []
+    if len(worst):  # as the sweep does (cli.sweep._worst_cases), with the sweep's CPU code
+        from types import SimpleNamespace
+
+        from .. import xla
+        from .sweep import _worst_cases
+
+        s = meta["sweep"]
+        xla.configure(small_loops=True, reproducible=s["cpu_codegen"] != "fma allowed",
+                      wide_vectors=True)
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        ns = SimpleNamespace(t_final=s["t_final"], dt=s["dt"], dtype=s["dtype"], out=out,
+                             worst_key=a.worst_key)
+        worst_info, fig = _worst_cases(ns, res, _controller_of(s), worst)
+        save_figure(fig, os.path.join(out, "worst.png"))
+        figures["worst"] = "worst.png"
+        files += ["worst.png", "worst_trajectories.npz"]
     write_json(os.path.join(out, "summary.json"), {
         "partial": False, "merged_from": [os.path.abspath(d) for d in shard_dirs],
         "config": {k: v for k, v in config.items() if k not in ("chunk_size",)},
         "summary": res.summary(), "signoff": so["signoff"], "outputs": files,
-        "figures": {"histograms": "histograms.png",
-                    **({"drivers": "drivers.png"} if "drivers.png" in so["files"] else {})},
+        "worst": {"key": a.worst_key, "cases": worst_info}, "figures": figures,
         "timing": {"wall_s": time.perf_counter() - t0, "write_s": t_written - t_w}})
     s = res.summary()
     print(f"merged {len(shard_dirs)} shards: {s['n']} scenarios, success {s['n_success']}/"
