@@ -35,7 +35,10 @@ if [ -n "${SLURM_JOB_ID:-}" ] && command -v srun >/dev/null; then RUN=(srun --nt
 if [ "${MODE:-shard}" = merge ]; then
     shards=()
     for ((i = 0; i < SHARDS; i++)); do shards+=("$OUT/shard_$i"); done
-    exec "${RUN[@]}" "$PY" -m spacejax.sweep merge "$OUT/merged" "${shards[@]}"
+    # --force: a merge run again replaces its own earlier outputs; the 5 worst cases are
+    # re-simulated as a single run would
+    exec "${RUN[@]}" "$PY" -m spacejax.sweep merge "$OUT/merged" "${shards[@]}" \
+        --worst "${WORST:-5}" --force
 fi
 
 I=${SLURM_ARRAY_TASK_ID:?run as a Slurm array task (or set SLURM_ARRAY_TASK_ID)}
