@@ -267,6 +267,7 @@ def test_angular_momentum_stays_zero(name):
     assert float(tr.metrics.max_momentum) < 1e-9
 
 
+@pytest.mark.slow  # ~12 s under load (--durations, shared 2-core VM)
 def test_momentum_metric_and_conservation_with_spinning_base():
     """Control for the test above: a non-zero initial momentum is reported and conserved."""
     x0 = sj.initial_state(ROBOT)
@@ -319,6 +320,7 @@ def _assert_same_run(batched, single, label):
         np.testing.assert_allclose(b, s, rtol=1e-9, atol=atol, err_msg=f"{label}: {field}")
 
 
+@pytest.mark.slow  # ~14 s under load (--durations, shared 2-core VM)
 def test_vmap_over_mixed_faults_equals_single_runs():
     faults = sj.FaultScenario(**BATCH_FAULTS)
     ctrl = _tanh_smftc()
@@ -405,6 +407,7 @@ def _stack(trees):
     return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
 
 
+@pytest.mark.slow  # ~16 s under load (--durations, shared 2-core VM)
 def test_diverging_batch_member_leaves_others_intact():
     absurd = dataclasses.replace(sj.paper_gains(), k21=1e6, k22=1e6)
     controllers = [_tanh_smftc(), _tanh_smftc(absurd), _tanh_smftc(lam_hat0=(1.0, 1.0)),

@@ -15,6 +15,7 @@ from tuning import gradcheck as G
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+@pytest.mark.slow  # ~30 s under load (--durations, shared 2-core VM)
 def test_gate_table_on_a_small_case():
     import jax
 

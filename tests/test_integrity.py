@@ -43,6 +43,7 @@ def _errors(lines):
 
 # -- one writer per folder ----------------------------------------------------------------
 
+@pytest.mark.slow  # ~26 s under load (--durations, shared 2-core VM)
 def test_a_second_writer_is_refused_naming_the_first(tmp_path, capsys):
     out = tmp_path / "o"
     holder = subprocess.Popen(
@@ -93,6 +94,7 @@ def _damage(kind, chunk_path, other_chunk_path):
 
 
 @pytest.mark.parametrize("kind", ["short", "nan", "foreign"])
+@pytest.mark.slow  # ~17 s under load (--durations, shared 2-core VM)
 def test_a_damaged_chunk_is_refused_by_name_and_recomputed_alone(tmp_path, capsys, whole, kind):
     other = tmp_path / "other"
     if kind == "foreign":
@@ -119,6 +121,7 @@ def test_a_damaged_chunk_is_refused_by_name_and_recomputed_alone(tmp_path, capsy
     assert json.loads((out / "summary.json").read_text())["resumed_chunks"] == 2
 
 
+@pytest.mark.slow  # ~13 s under load (--durations, shared 2-core VM)
 def test_resume_alone_reads_the_sweeps_options(tmp_path, capsys):
     out = tmp_path / "o"
     assert _run(out, "--seed", "3") == 0
@@ -165,6 +168,7 @@ def test_every_manifest_field_is_checked_on_resume(tmp_path, capsys):
 
 # -- same scenarios whatever the float setting ---------------------------------------------
 
+@pytest.mark.slow  # ~30 s under load (--durations, shared 2-core VM)
 def test_the_same_seed_gives_the_same_scenarios_with_and_without_x64(tmp_path):
     code = textwrap.dedent("""
         import sys, jax, numpy as np
@@ -188,6 +192,7 @@ def test_the_same_seed_gives_the_same_scenarios_with_and_without_x64(tmp_path):
 
 # -- honest figures and counts ------------------------------------------------------------
 
+@pytest.mark.slow  # ~33 s under load (--durations, shared 2-core VM)
 def test_worst_figure_is_drawn_from_every_step_and_diverged_runs_are_counted_as_such(
         tmp_path, capsys, monkeypatch):
     from spacejax import plots
@@ -337,6 +342,7 @@ def test_ctrl_c_at_any_phase_exits_130_in_one_line(tmp_path, tool):
 
 # -- the library's checks -----------------------------------------------------------------------
 
+@pytest.mark.slow  # ~13 s under load (--durations, shared 2-core VM)
 def test_library_refuses_what_it_used_to_accept(tmp_path):
     with pytest.raises(ValueError, match="lam_hat0"):
         sj.smftc(lam_hat0=(-1.0, 1.0))

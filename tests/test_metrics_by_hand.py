@@ -155,6 +155,7 @@ CASES = {
 
 
 @pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.slow  # ~14 s under load (--durations, shared 2-core VM)
 def test_every_metric_matches_hand_computation(case):
     controller, fault, kw = CASES[case]
     tr = _sim(controller, fault, **kw)

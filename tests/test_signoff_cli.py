@@ -182,6 +182,7 @@ def test_plan_bad_input(argv, capsys):
     _one_line_exit_2(sw.main(argv), capsys)
 
 
+@pytest.mark.slow  # ~18 s under load (--durations, shared 2-core VM)
 def test_rerun_from_the_parquet_alone_reproduces_the_sweep_bit_for_bit(swept, tmp_path, capsys):
     out, _ = swept
     alone = tmp_path / "alone"
@@ -273,6 +274,7 @@ def test_planted_low_lam_on_joint_2_is_named_first(tmp_path, capsys):
     assert (out / "drivers.png").stat().st_size > 0
 
 
+@pytest.mark.slow  # ~14 s under load (--durations, shared 2-core VM)
 def test_every_recorded_dispersion_reaches_the_simulation(swept):
     """Basilisk's issue 1164 (dispersions generated but never applied): rebuilt from the
     table, changing any dispersed input column of one scenario changes its metrics."""

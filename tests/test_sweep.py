@@ -295,6 +295,7 @@ def test_load_gains(tmp_path):
 # ---------------------------------------------------------------------------- CLI
 
 
+@pytest.mark.slow  # ~43 s under load (--durations, shared 2-core VM)
 def test_cli_small_run_writes_csv_json_figures(tmp_path, capsys):
     g = sj.paper_gains()
     gains = tmp_path / "gains.json"
@@ -424,6 +425,7 @@ def test_cli_compile_cache_is_filled_and_changes_no_result(tmp_path):
     assert csv[0] == csv[1] == csv[2]
 
 
+@pytest.mark.slow  # ~12 s under load (--durations, shared 2-core VM)
 def test_cli_lam_bounds_come_from_the_gains_file_unless_given(tmp_path, capsys):
     g = sj.paper_gains()
     gains = tmp_path / "g.json"
@@ -601,6 +603,7 @@ def test_resume_refuses_a_missing_other_or_corrupt_store(tmp_path, capsys):
     assert rc == 2 and len(err) == 1 and "chunk_000001.npz is unreadable" in err[0]
 
 
+@pytest.mark.slow  # ~23 s under load (--durations, shared 2-core VM)
 def test_force_removes_only_this_commands_outputs(tmp_path, capsys):
     out = tmp_path / "o"
     base = ["--n", "4", "--t-final", "0.2", "--chunk-size", "2", "--quiet", "--out", str(out)]
@@ -626,6 +629,7 @@ def test_unusable_out_or_devices_get_one_line_before_any_work(argv, tmp_path, ca
     assert rc == 2 and len(err) == 1 and "Traceback" not in err[0], err
 
 
+@pytest.mark.slow  # ~14 s under load (--durations, shared 2-core VM)
 def test_run_sweep_stops_when_asked_and_the_store_holds_what_is_done(tmp_path):
     from spacejax.store import ChunkStore
 

@@ -231,6 +231,7 @@ def test_resume_needs_a_checkpoint_and_a_corrupt_one_gets_one_line(tmp_path):
     assert r.returncode == 2 and "config.json" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow  # ~14 s under load (--durations, shared 2-core VM)
 def test_resumed_run_equals_an_uninterrupted_one(tmp_path):
     from tuning.tuner import Tuner
 
