@@ -46,7 +46,7 @@ LAM_MARGIN = 0.1
 SUCCESS_MARGIN = 0.3
 V0_MAX = 0.2
 #: how a mixture's ratio constraints are split (TuneConfig.components)
-COMPONENTS = ("members", "base-shifted", "pooled")
+COMPONENTS = ("members", "base-shifted", "base-initial-shifted", "pooled")
 
 
 #: the largest budget accepted: 10^8 rollouts, about 1600 default runs (a day and more on
@@ -104,7 +104,9 @@ class TuneConfig:
         constraint's own margin, like the training distribution's).
       components: with a mixture, the components the ratio constraints hold on: "members"
         (the training distribution and each shifted member), "base-shifted" (the training
-        distribution and all shifted members together), or "pooled" (the whole batch only).
+        distribution and all shifted members together), "base-initial-shifted" (the same with
+        the ``initial`` member, whose torque peaks come at the start, on its own), or
+        "pooled" (the whole batch only).
       grad_estimator, directions, smooth_sigma: the gradient methods' slopes: "tanh"
         (pathwise, every term), "mixed" (tanh for ITAE, antithetic Gaussian smoothing of the
         true-sign values with ``directions`` pairs at scale ``smooth_sigma`` for the

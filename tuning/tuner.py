@@ -57,6 +57,11 @@ def constraint_groups(config: TuneConfig, comp) -> np.ndarray:
     comp = np.asarray(comp, int)
     if config.components == "base-shifted":
         return (comp > 0).astype(int)
+    if config.components == "base-initial-shifted":
+        from .robustness import NAMES
+
+        init = NAMES.index("initial") + 1
+        return np.where(comp == 0, 0, np.where(comp == init, 2, 1))
     if config.components == "pooled":
         return np.zeros_like(comp)
     return comp
