@@ -348,8 +348,9 @@ def test_docs_are_guides_and_results_are_indexed():
         m = re.match(r"\| \[([^\]]+)\]\(", line)
         if m:
             rows[m.group(1)] = line.rsplit("|", 2)[-2]
+    # fresh `python -m benchmarks.run` outputs (benchmark_*, git-ignored) are not stored ones
     stored = sorted({p.name.split(".")[0] for p in results.iterdir()
-                     if p.is_file() and not p.name.startswith((".", "README"))})
+                     if p.is_file() and not p.name.startswith((".", "README", "benchmark_"))})
     assert sorted(Path(r).stem for r in rows) == stored, (sorted(rows), stored)
     for md in _markdown_files():
         if md == results / "README.md":
