@@ -101,6 +101,9 @@ class DirLock:
     over). :meth:`acquire` raises :class:`LockedError` naming the holder."""
 
     NAME = ".spacejax.lock"
+    #: locks this process holds: realpath -> [fd, holders] (re-entrant within a process: a
+    #: library user may open a folder's store twice; two processes never share one)
+    _held: dict = {}
 
     def __init__(self, directory, what: str = ""):
         self.dir = os.fspath(directory)
@@ -112,6 +115,11 @@ class DirLock:
         import fcntl
 
         os.makedirs(self.dir, exist_ok=True)
+        key = os.path.realpath(self.path)
+        if key in DirLock._held:
+            DirLock._held[key][1] += 1
+            self._fd, self._key = DirLock._held[key][0], key
+            return self
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -127,12 +135,18 @@ class DirLock:
         os.ftruncate(fd, 0)
         os.write(fd, f"pid {os.getpid()}, {self.what or 'spacejax'}, started "
                      f"{time.strftime('%Y-%m-%d %H:%M:%S')}".encode())
-        self._fd = fd
+        self._fd, self._key = fd, key
+        DirLock._held[key] = [fd, 1]
         return self
 
     def release(self) -> None:
         if self._fd is not None:
-            os.close(self._fd)  # closing drops the flock; the file may stay (harmless)
+            entry = DirLock._held.get(self._key)
+            if entry is not None:
+                entry[1] -= 1
+                if entry[1] <= 0:
+                    del DirLock._held[self._key]
+                    os.close(self._fd)  # closing drops the flock; the file may stay
             self._fd = None
 
     def __enter__(self):

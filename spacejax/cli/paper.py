@@ -291,8 +291,19 @@ def _case_figures(case, case_title, fig_numbers, fault, trajs, bounds):
     ]
 
 
+_LOCKS: list = []  # the --out lock of the running main(), released when it returns
+
+
 def main(argv=None) -> int:
     """Entry point; returns the exit status (0 ok, 2 bad usage, 1 failure while writing)."""
+    try:
+        return _main(argv)
+    finally:
+        while _LOCKS:
+            _LOCKS.pop().release()
+
+
+def _main(argv=None) -> int:
     # stays long: one linear script (validate, set XLA before JAX starts, simulate, draw,
     # write) whose steps share the exit-status handling; the work is in the helpers above
     try:
@@ -303,7 +314,7 @@ def main(argv=None) -> int:
         return int(exc.code or 0)
     try:
         n_steps = _validate(args)
-        lock = _check_out(args.out, args.force)  # noqa: F841 - held until the process ends
+        _LOCKS.append(_check_out(args.out, args.force))  # held until main returns
         out = Path(args.out)
     except ValueError as exc:
         return _err(exc)
