@@ -80,6 +80,7 @@ PEAK = ("max_error", "max_error_post", "max_tau", "chattering")
     ("smftc-tanh", smftc(sign="tanh"), 1e-9),
     ("smftc-hard", smftc(), 1e-3),
 ])
+@pytest.mark.slow  # ~47 s under load (--durations, shared 2-core VM)
 def test_numpy_baselines_match_spacejax(scenarios, name, controller, rtol):
     sc_jax, sc_np = scenarios
     ref = _spacejax_metrics(sc_jax, controller, T_AGREE)

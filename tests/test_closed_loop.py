@@ -209,6 +209,7 @@ def test_case_52_projected_lam_hat_tracks_true_lambda():
     assert np.all(dev <= 0.15), f"max |lam_hat - lam| over the last 5 s = {dev}"
 
 
+@pytest.mark.slow  # ~25 s under load (--durations, shared 2-core VM)
 def test_case_52_literal_law_diverges_after_lam_hat_crosses_zero():
     tr = _run("literal_5.2")
     assert int(tr.status) != 0

@@ -146,6 +146,7 @@ CHANGES = {"n": ["--n", "7"], "seed": ["--seed", "9"], "controller": ["--control
            "distribution": ["--p-ramp", "0.9"]}
 
 
+@pytest.mark.slow  # ~44 s under load (--durations, shared 2-core VM)
 def test_every_manifest_field_is_checked_on_resume(tmp_path, capsys):
     out = tmp_path / "o"
     assert _run(out) == 0
@@ -221,6 +222,7 @@ def test_worst_figure_is_drawn_from_every_step_and_diverged_runs_are_counted_as_
     assert "non-finite excluded" not in printed
 
 
+@pytest.mark.slow  # ~23 s under load (--durations, shared 2-core VM)
 def test_lam_settling_time_tells_healthy_never_settled_and_never_started_apart():
     fault = sj.FaultScenario(t_fault=np.array([0.05, 5.0]), lam=np.array([0.3, 0.5]),
                              ramp=np.zeros(2))
@@ -234,6 +236,7 @@ def test_lam_settling_time_tells_healthy_never_settled_and_never_started_apart()
     assert np.isnan(np.asarray(healthy.lam_settling_time)).all()
 
 
+@pytest.mark.slow  # ~17 s under load (--durations, shared 2-core VM)
 def test_short_horizon_says_the_last_window_is_the_whole_run(tmp_path, capsys):
     assert _run(tmp_path / "o") == 0
     err = capsys.readouterr().err
@@ -384,6 +387,7 @@ def test_benchmarks_refuse_more_devices_than_cores():
 
 # -- the sampler: every field against its distribution, and independent ----------------------
 
+@pytest.mark.slow  # ~16 s under load (--durations, shared 2-core VM)
 def test_every_sampled_field_has_its_distribution_and_the_fields_are_independent():
     """Two fields drawn from one random key (the same uniforms) would be perfectly rank
     correlated; a field drawn on the wrong range fails its Kolmogorov-Smirnov test."""

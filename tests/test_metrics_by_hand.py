@@ -214,6 +214,7 @@ def test_lam_band_moves_the_settling_time():
     assert np.all(np.asarray(tr.metrics.lam_settling_time) < narrow)
 
 
+@pytest.mark.slow  # ~24 s under load (--durations, shared 2-core VM)
 def test_divergence_freezes_the_run_and_later_samples_do_not_count():
     """An error bound of 0.04 rad (the unbounded run peaks at 0.059 rad on joint 1) stops
     the run: status 'bound exceeded', t_fail at the first sample over the bound, the state

@@ -51,6 +51,7 @@ def shards(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow  # ~71 s under load (--durations, shared 2-core VM)
 def test_shards_merged_equal_one_run(shards, capsys):
     capsys.readouterr()
     s1 = json.loads((shards / "s1" / "summary.json").read_text())
@@ -69,6 +70,7 @@ def test_shards_merged_equal_one_run(shards, capsys):
         (shards / "whole" / "worst_trajectories.npz").read_bytes()
 
 
+@pytest.mark.slow  # ~26 s under load (--durations, shared 2-core VM)
 def test_a_shard_smaller_than_the_chunk_size_has_the_whole_runs_rows(shards, tmp_path):
     from spacejax.table import read_table
 

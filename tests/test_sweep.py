@@ -585,6 +585,7 @@ def test_interrupted_and_resumed_sweep_equals_an_uninterrupted_one(tmp_path):
     assert s["partial"] is False and s["resumed_chunks"] >= 1
 
 
+@pytest.mark.slow  # ~21 s under load (--durations, shared 2-core VM)
 def test_resume_refuses_a_missing_other_or_corrupt_store(tmp_path, capsys):
     base = ["--n", "6", "--t-final", "0.2", "--chunk-size", "2", "--worst", "0", "--quiet",
             "--onset-min", "0.05", "--onset-max", "0.1"]

@@ -209,6 +209,7 @@ def test_bad_options_exit_2_with_one_line(tmp_path, extra):
     assert not (tmp_path / "o" / "config.json").exists()
 
 
+@pytest.mark.slow  # ~15 s under load (--durations, shared 2-core VM)
 def test_unwritable_out_is_refused_before_any_work():
     r = _cli(["--out", "/proc/spacejax-no-such-dir"])
     assert r.returncode == 2

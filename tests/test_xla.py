@@ -56,6 +56,7 @@ print(json.dumps({"same": dict(os.environ) == before, "state": spacejax.xla.stat
 """
 
 
+@pytest.mark.slow  # ~20 s under load (--durations, shared 2-core VM)
 def test_import_spacejax_leaves_the_environment_unchanged():
     for env in (_clean_env(), _clean_env(XLA_FLAGS="--xla_cpu_max_isa=AVX")):
         p = subprocess.run([sys.executable, "-c", _IMPORT_ONLY], env=env, cwd=ROOT,
@@ -89,6 +90,7 @@ def test_configure_all_settings_and_respects_user_flags():
     assert r["flags"].split() == mine.split() + [xla.SMALL_LOOP_FLAG]
 
 
+@pytest.mark.slow  # ~22 s under load (--durations, shared 2-core VM)
 def test_wide_vectors_only_with_avx512_and_never_with_fma_free_code():
     r = _report(kw="reproducible=False, wide_vectors=True")
     if xla.has_avx512():
