@@ -462,6 +462,10 @@ def main(argv=None) -> int:
                           sigma=a.sigma, directions=a.directions, t_final=a.t_final, dt=a.dt,
                           dtype=a.dtype).validate()
         at = a.gains if a.gains is not None else a.at  # --gains: the earlier flag
+        from spacejax import xla
+
+        if not xla.backends_started():  # before point() starts JAX: the tuner CLI's code
+            xla.configure(small_loops=True, reproducible=False)
         theta, delta, label = point(at)
         if a.out is not None:
             d = os.path.dirname(os.path.abspath(a.out))
@@ -472,9 +476,6 @@ def main(argv=None) -> int:
         return 2
     except SystemExit as e:
         return int(e.code or 0)
-    from spacejax import xla
-
-    xla.configure(small_loops=True, reproducible=False)  # the tuner CLI's code generation
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -311,7 +311,8 @@ def main(argv=None) -> int:
         return int(e.code or 0)
     from spacejax import xla
 
-    xla.configure(small_loops=True, reproducible=False)  # the tuner CLI's code generation
+    if not xla.backends_started():
+        xla.configure(small_loops=True, reproducible=False)  # the tuner CLI's code generation
     import jax
 
     jax.config.update("jax_enable_x64", True)
