@@ -243,6 +243,7 @@ def test_short_horizon_says_the_last_window_is_the_whole_run(tmp_path, capsys):
     assert "not longer than the 5 s window" in err
 
 
+@pytest.mark.slow  # ~37 s under load (--durations, shared 2-core VM)
 def test_summary_records_which_gains_file_ran(tmp_path, capsys):
     out = tmp_path / "o"
     assert _run(out, "--gains", "default") == 0
@@ -254,6 +255,7 @@ def test_summary_records_which_gains_file_ran(tmp_path, capsys):
 
 # -- permissions ----------------------------------------------------------------------------
 
+@pytest.mark.slow  # ~14 s under load (--durations, shared 2-core VM)
 def test_outputs_follow_the_users_umask(tmp_path):
     old = os.umask(0o022)
     try:

@@ -102,6 +102,7 @@ def test_no_failure_gives_an_upper_bound_not_zero():
     assert 0 < r.interval[1] < 0.01 and "P <" in r.message
 
 
+@pytest.mark.slow  # ~18 s under load (--durations, shared 2-core VM)
 def test_configurations_sum_to_one_and_the_standard_space_gives_the_distribution():
     from scipy import stats
 

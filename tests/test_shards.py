@@ -84,6 +84,7 @@ def test_a_shard_smaller_than_the_chunk_size_has_the_whole_runs_rows(shards, tmp
         assert v.dtype == whole[k].dtype and v.tobytes() == whole[k][21:42].tobytes(), k
 
 
+@pytest.mark.slow  # ~67 s under load (--durations, shared 2-core VM)
 def test_merge_refuses_missing_duplicated_foreign_and_corrupt_shards(shards, tmp_path, capsys):
     s = [str(shards / f"s{i}") for i in range(3)]
     out = tmp_path / "m"

@@ -124,6 +124,7 @@ def test_failures_csv_lists_each_failing_scenario_and_its_requirements(swept):
     assert {"lam_1", "t_fault_2", "m2", "omega_1"} <= set(f.columns)
 
 
+@pytest.mark.slow  # ~19 s under load (--durations, shared 2-core VM)
 def test_default_requirements_are_the_success_rule(tmp_path, capsys):
     out = tmp_path / "o"
     assert sw.main(BASE + ["--out", str(out)]) == 0
