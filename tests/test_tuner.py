@@ -267,7 +267,21 @@ def test_cli_quick_run_writes_gains_that_load_and_reproduce(tmp_path):
     r = _cli(["--out", str(out), "--lam-bounds", "0.05,2"], timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     doc = json.loads((out / "tuned_gains.json").read_text())
-    assert {"gains", "constraint", "validation", "training", "config"} <= set(doc)
+    assert {"gains", "constraint", "validation", "training", "config", "robustness"} <= set(doc)
+    # the file and the summary say whether the goals were met (a --quick run misses some)
+    missed = {k: [g for g, ok in v["goal_met"].items() if not ok]
+              for k, v in [("held-out", doc["validation"])] + list(doc["robustness"]["distributions"].items())}
+    missed = {k: v for k, v in missed.items() if v}
+    assert doc["goals_met"] is (not missed) and doc["goals_missed"] == missed
+    line = [ln for ln in r.stdout.splitlines() if ln.startswith("goals: ")]
+    assert len(line) == 1 and (("MISSED" in line[0]) == bool(missed)), r.stdout
+    assert set(doc["robustness"]["distributions"]) == {"reference", "faults", "timing", "payload",
+                                                       "initial"}
+    report = (out / "report.md").read_text()
+    assert "tau (tail mean / paper tail mean)" in report and "## Robustness" in report
+    sp = doc["training"]["spent"]
+    assert sp["total"] == sp["search"] + sp["selection"] and sp["search"] >= sp["budget"]
+    assert f"Search budget {sp['budget']:.0f} rollouts, {sp['search']:.0f} spent by the search" in report
     assert doc["controller"]["lam_bounds"] == [0.05, 2.0]  # what the sweep's --gains applies
     c = doc["constraint"]
     for i, k in enumerate(("k21", "k22")):  # eq. (32) in the written file
@@ -277,7 +291,13 @@ def test_cli_quick_run_writes_gains_that_load_and_reproduce(tmp_path):
         assert (out / f).exists(), f
     import tuning
 
-    g = tuning.load_gains(str(out / "tuned_gains.json"))
+    import contextlib
+    import warnings
+
+    with (pytest.warns(UserWarning, match="missed its goals") if missed
+          else contextlib.nullcontext()):
+        warnings.simplefilter("always")
+        g = tuning.load_gains(str(out / "tuned_gains.json"))
     assert all(getattr(g, k) == doc["gains"][k] for k in doc["gains"])
     # the same again without --force is refused; with --force only its outputs are replaced
     (out / "mine.txt").write_text("keep")
