@@ -78,10 +78,15 @@ def _code_cells(nb):
 
 
 def _kinds(cell):
-    """The kinds of a cell's outputs, in order: ("stream", name) or (type, mime types)."""
+    """The kinds of a cell's outputs, in order: ("stream", name) or (type, mime types).
+    Consecutive writes to one stream count as one output, as a notebook shows them (how a
+    kernel splits them into messages depends on timing: two prints around a slow import
+    arrive as one message or two)."""
     out = []
     for o in cell.outputs:
         if o.output_type == "stream":
+            if out and out[-1] == ("stream", o.name):
+                continue
             out.append(("stream", o.name))
         else:
             out.append((o.output_type, tuple(sorted(o.get("data", {})))))
