@@ -44,6 +44,8 @@ import time
 
 import numpy as np
 
+from spacejax.cli.common import check_out_file
+
 from .engine import TERMS, RolloutSettings, population_grads, population_metrics
 from .params import THETA_NAMES
 
@@ -467,10 +469,7 @@ def main(argv=None) -> int:
         if not xla.backends_started():  # before point() starts JAX: the tuner CLI's code
             xla.configure(small_loops=True, reproducible=False)
         theta, delta, label = point(at)
-        if a.out is not None:
-            d = os.path.dirname(os.path.abspath(a.out))
-            if not os.path.isdir(d) or not os.access(d, os.W_OK):
-                raise ValueError(f"--out {a.out}: its folder does not exist or is not writable")
+        check_out_file(a.out)
     except ValueError as e:
         print(error_line(PROG, e), file=sys.stderr)
         return 2

@@ -34,6 +34,8 @@ import time
 
 import numpy as np
 
+from spacejax.cli.common import check_out_file
+
 PROG = "python -m tuning.robustness"
 #: scenarios per shifted distribution in the standing check
 DEFAULT_N = 1000
@@ -300,10 +302,7 @@ def main(argv=None) -> int:
             lb = tuple(c.get("lam_bounds", (0.1, 2.0))) if isinstance(c, dict) else (0.1, 2.0)
         cfg = doc.get("config", {}) if isinstance(doc.get("config"), dict) else {}
         t_final, dt = float(cfg.get("t_final", 30.0)), float(cfg.get("dt", 1e-3))
-        if a.out is not None:
-            d = os.path.dirname(os.path.abspath(a.out))
-            if not os.path.isdir(d) or not os.access(d, os.W_OK):
-                raise ValueError(f"--out {a.out}: its folder does not exist or is not writable")
+        check_out_file(a.out)
     except ValueError as e:
         print(error_line(PROG, e), file=sys.stderr)
         return 2

@@ -19,7 +19,8 @@ from .. import _interrupt
 from .._interrupt import Interrupted
 from ..io import DirLock, LockedError
 
-__all__ = ["Parser", "UsageError", "error_line", "run_main", "check_out", "check_cpu_devices",
+__all__ = ["Parser", "UsageError", "error_line", "run_main", "check_out", "check_out_file",
+           "check_cpu_devices",
            "remove_outputs", "StopFlag", "Interrupted", "lock_out", "is_disk_full",
            "check_resources"]
 
@@ -128,6 +129,16 @@ def check_out(out: str, *, force: bool, resume: bool, lock: str | None = None):
         raise UsageError(f"--out {out}: directory exists and is not empty (use --force to "
                          f"overwrite this command's outputs or --resume to continue)")
     return held
+
+
+def check_out_file(path, flag: str = "--out") -> None:
+    """Refuse an output *file* whose folder does not exist or is not writable (before any
+    work); None passes."""
+    if path is None:
+        return
+    d = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(d) or not os.access(d, os.W_OK):
+        raise UsageError(f"{flag} {path}: its folder does not exist or is not writable")
 
 
 def check_cpu_devices(n, cores: int) -> None:
