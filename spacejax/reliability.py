@@ -25,7 +25,9 @@ failure of the sweep.
 
 * ``"subset"`` (the default; no gradients): subset simulation (Au & Beck 2001) in the full
   standard space, the discrete inputs included as four more normals: nested levels of
-  conditional failure, each sampled by chains of preconditioned Crank-Nicolson moves.
+  conditional failure, each sampled by chains of preconditioned Crank-Nicolson moves; the
+  levels are planned to spend the whole budget, the standard error is the genealogical one
+  (over the first-level ancestors of the failing samples) and the interval log-normal.
   Measured the most reliable of the four (docs/reliability.md).
 * ``"form-is"`` (uses gradients): FORM's design point ``u* = argmin |u|`` on
   ``g(u) = 0`` per configuration. Directions come from the gradient of a smoothed
@@ -39,8 +41,9 @@ failure of the sweep.
   same importance sampling.
 * ``"mc"``: plain Monte Carlo from :func:`~spacejax.sample_scenarios` (the reference).
 
-The estimate comes with a normal-approximation interval of the stratified importance
-sampling estimator (its standard error from the weighted samples); with no failure at all,
+The estimate comes with an interval: for subset simulation log-normal around its
+genealogical standard error, for the importance sampling methods the normal approximation
+of the stratified estimator (its standard error from the weighted samples); with no failure at all,
 the estimate is 0 and the interval's upper end is the exact Clopper-Pearson bound of the
 runs drawn from the distribution itself (the defensive share), never 0. See
 docs/reliability.md for the validation against brute force.
@@ -327,8 +330,10 @@ class ReliabilityResult:
 
     Attributes:
       estimate: P(fail).
-      interval: (low, high) at ``confidence`` (normal approximation of the importance
-        sampling estimator; exact Clopper-Pearson for ``mc`` and when nothing failed).
+      interval: (low, high) at ``confidence`` (``subset``: log-normal,
+        ``estimate * exp(+-z sqrt(log(1 + rel_std_error^2)))``; the importance sampling
+        methods: normal approximation; exact Clopper-Pearson for ``mc`` and when nothing
+        failed).
       std_error, rel_std_error: of the estimate (rel: std_error / estimate, inf at 0).
       runs: rollouts spent (a forward-mode gradient counts D + 1).
       n_failures: failing samples seen in the estimation stage.
@@ -545,21 +550,29 @@ def estimate(ls: LimitState, *, method: str = "subset", budget: int = 10_000,
     start = ls.runs
     C = len(ls.configs)
     if method == "subset":
-        n_level = max(100, int(budget // 5))
-        est, se, nf, hist, _, levels, nearest = _subset(ls, rng, n_level, budget, confidence)
+        out = _subset(ls, rng, budget)
+        est, se, nf, hist, levels, nearest = (out[k] for k in (
+            "estimate", "se", "failures", "history", "levels", "nearest"))
+        n_first = out["n_first"]
         zc = _z(confidence)
         msg = ""
         if nf == 0:
             from .signoff import clopper_pearson_upper
 
-            up = clopper_pearson_upper(0, n_level, confidence)
+            up = clopper_pearson_upper(0, n_first, confidence)
             msg = (f"no scenario failed within the budget after {levels} levels: P < "
                    f"{up:.3g} (the first level is plain sampling, at confidence "
                    f"{confidence:g})")
             lo, hi = 0.0, up
         else:
-            lo, hi = max(0.0, est - zc * se), est + zc * se
-        design, dps = [{"levels": levels, "samples_per_level": n_level}], None
+            # log-normal: the estimate is a product of the levels' fractions, skewed to the
+            # right; measured, this interval covers better than est +- z se, whose misses
+            # are nearly all low estimates (docs/reliability.md)
+            s_log = math.sqrt(math.log1p((se / est) ** 2))
+            lo, hi = est * math.exp(-zc * s_log), est * math.exp(zc * s_log)
+        design, dps = [{"levels": levels, "samples_per_level": out["samples_per_level"],
+                        "ancestors": out["ancestors"],
+                        "std_error_au_beck": float(out["se_au_beck"])}], None
         if nearest is not None:
             c = int(_discrete(ls, nearest[None, D:])[0])
             design[0].update(configuration=ls.configs[c].name, beta=float(np.linalg.norm(
@@ -567,8 +580,8 @@ def estimate(ls: LimitState, *, method: str = "subset", budget: int = 10_000,
             if hasattr(ls, "nominal"):
                 dps = scenarios_from_normals(nearest[None, :D], ls.configs[c].failing,
                                              ls.configs[c].ramp, ls.dist, ls.nominal)
-        if est >= 1.0 - 1e-12 and levels == 0 and nf == n_level:
-            msg = f"every one of the first {n_level} scenarios failed: P ~ 1"
+        if est >= 1.0 - 1e-12 and levels == 0 and nf == n_first:
+            msg = f"every one of the first {n_first} scenarios failed: P ~ 1"
         return ReliabilityResult(estimate=float(est), interval=(float(lo), float(hi)),
                                  confidence=confidence, std_error=float(se),
                                  rel_std_error=float(se / est) if est > 0 else math.inf,
@@ -653,48 +666,54 @@ def _discrete(ls, v):
                                                                   ramping.tolist())], int)
 
 
-def _subset(ls: LimitState, rng, n_level: int, budget: int, confidence: float,
-            p0: float = 0.1, rho: float = 0.6):
+def _subset(ls: LimitState, rng, budget: int, p0: float = 0.1, rho: float = 0.6,
+            p_plan: float = 1e-4):
     """Subset simulation (Au & Beck 2001) in the full standard space (the 24 continuous
     inputs and 4 discrete ones): nested levels g <= b_1 > b_2 > ... > 0, each level's
     conditional samples from chains of preconditioned Crank-Nicolson moves
     (u' = rho u + sqrt(1 - rho^2) xi, which leave N(0, I) invariant, accepted when
-    g(u') <= b; rho adapted step by step to an acceptance near 0.44). The coefficient of variation counts each level's chain correlation
-    (Au & Beck eq. 29). Returns (estimate, std error, failures, history, runs, levels)."""
+    g(u') <= b; rho adapted step by step to an acceptance near 0.44).
+
+    **The whole budget is spent**: the first level draws ``budget / (1 + (m0 - 1)(1 - p0))``
+    samples, m0 the levels a probability of ``p_plan`` would need; after every level the
+    levels still needed are re-planned from the tail of that level's margins (the p0 and
+    p0^2 quantiles, extrapolated log-linearly to g = 0) and the budget left is shared
+    among them; the final level gets all that is left.
+
+    **The standard error** is the genealogical (ancestral) one: every sample carries the
+    index of the first-level sample its chain descends from, and the estimate is a sum of
+    those N_1 ancestors' shares; the variance of that sum, as if the ancestors were
+    independent (Chan & Lai 2013; Du & Guyader 2021), counts both the chains' correlation
+    within a level and the correlation between levels (Au & Beck's gamma counts only the
+    first; measured, it underestimated the spread by 20 % and more, docs/reliability.md).
+    Au & Beck's coefficient of variation is returned too, as a diagnostic.
+
+    Returns a dict: estimate, se, se_au_beck, failures, history, runs, levels, nearest,
+    n_first, samples_per_level, ancestors (distinct first-level ancestors of the failures).
+    """
     W = D + 4
-    u = rng.standard_normal((n_level, W))
+    m0 = max(1, math.ceil(math.log(p_plan) / math.log(p0) - 1e-9))
+    n_first = max(20, int(budget / (1 + (m0 - 1) * (1 - p0))))
+    u = rng.standard_normal((n_first, W))
     g = ls.value(u[:, :D], _discrete(ls, u[:, D:]))
-    spent = n_level
-    chains = None  # (n_seeds, steps) of the current level's samples; None: independent
-    prob, cov2, hist, levels = 1.0, 0.0, [], 0
-    n_seeds = max(1, int(round(p0 * n_level)))
-    steps = max(2, n_level // n_seeds)
+    eve = np.arange(n_first)
+    spent = n_first
+    chains = None  # (n_seeds, steps) margins of the current level's chains; None: independent
+    prob, cov2, hist, levels, sizes = 1.0, 0.0, [], 0, [n_first]
 
     def level_cov2(mask_of, p_level, n):
         gamma = 0.0 if chains is None else _chain_gamma(mask_of(chains), p_level)
         return (1 - p_level) / (p_level * n) * (1 + gamma)
 
-    while True:
-        order = np.argsort(g, kind="stable")
-        b = g[order[n_seeds - 1]]
-        if b <= 0 or spent + n_seeds * (steps - 1) > budget:
-            frac = float(np.mean(g < 0))
-            prob *= frac
-            if frac > 0:
-                cov2 += level_cov2(lambda c: c < 0, frac, len(g))
-            hist.append((spent, prob))
-            break
-        p_level = n_seeds / len(g)
-        prob *= p_level
-        cov2 += level_cov2(lambda c, b=b: c <= b, p_level, len(g))
-        hist.append((spent, prob))
-        levels += 1
-        cu, cg = u[order[:n_seeds]].copy(), g[order[:n_seeds]].copy()
+    state = {"rho": rho}
+
+    def run_chains(cu, cg, b, steps):
+        """(steps, chains) margins and points of chains started at cu (the seeds kept)."""
         us, gs = [cu.copy()], [cg.copy()]
+        rho = state["rho"]
         for _ in range(steps - 1):
             prop = rho * cu + math.sqrt(1 - rho ** 2) * rng.standard_normal(cu.shape)
             pg = ls.value(prop[:, :D], _discrete(ls, prop[:, D:]))
-            spent += len(prop)
             acc = pg <= b
             cu = np.where(acc[:, None], prop, cu)
             cg = np.where(acc, pg, cg)
@@ -704,15 +723,85 @@ def _subset(ls: LimitState, rng, n_level: int, budget: int, confidence: float,
             # correlation rho of the pCN move, in the spread sqrt(1 - rho^2)
             spread = math.sqrt(1 - rho ** 2) * math.exp(0.5 * (acc.mean() - 0.44))
             rho = math.sqrt(1 - min(max(spread, 0.05), 0.99) ** 2)
-        u, g = np.concatenate(us), np.concatenate(gs)
-        chains = np.stack(gs, axis=1)
-    est = prob
-    se = est * math.sqrt(cov2) if est > 0 else 0.0
-    fails = np.nonzero(g < 0)[0]
+        state["rho"] = rho
+        return np.stack(us), np.stack(gs)
+
+    b_prev = None
+    while True:
+        n = len(g)
+        n_seeds = max(1, int(round(p0 * n)))
+        order = np.argsort(g, kind="stable")
+        b = g[order[n_seeds - 1]]
+        steps = _plan_steps(g[order], n_seeds, budget - spent, p0) if b > 0 else 0
+        if b <= 0 or steps < 2:
+            left = budget - spent
+            if b <= 0 and chains is not None and left >= len(chains):
+                # the last level came sooner than planned: its chains go on with what is left
+                more = left // len(chains) + 1
+                xu, xg = run_chains(u_last, chains[:, -1], b_prev, more)
+                spent += len(chains) * (more - 1)
+                chains = np.concatenate([chains, xg[1:].T], axis=1)
+                u = np.concatenate([u, xu[1:].reshape(-1, W)])
+                g = np.concatenate([g, xg[1:].reshape(-1)])
+                eve = np.concatenate([eve, np.tile(eve_seeds, more - 1)])
+                sizes[-1] = len(g)
+            frac = float(np.mean(g < 0))
+            prob *= frac
+            if frac > 0:
+                cov2 += level_cov2(lambda c: c < 0, frac, len(g))
+            hist.append((spent, prob))
+            break
+        p_level = n_seeds / n
+        prob *= p_level
+        cov2 += level_cov2(lambda c, b=b: c <= b, p_level, n)
+        hist.append((spent, prob))
+        levels += 1
+        sel = order[:n_seeds]
+        eve_seeds, b_prev = eve[sel], b
+        us, gs = run_chains(u[sel], g[sel], b, steps)
+        spent += n_seeds * (steps - 1)
+        u, g = us.reshape(-1, W), gs.reshape(-1)
+        eve = np.tile(eve_seeds, steps)
+        u_last = us[-1]
+        chains = gs.T
+        sizes.append(len(g))
+    fail = g < 0
+    se_ab = prob * math.sqrt(cov2) if prob > 0 else 0.0
+    se = 0.0
+    if fail.any() and n_first > 1:
+        share = np.bincount(eve[fail], minlength=n_first) / fail.sum()
+        se = prob * math.sqrt(max(0.0, n_first / (n_first - 1) * (share @ share - 1 / n_first)))
     nearest = None  # the most likely failing sample seen (the smallest |u|)
+    fails = np.nonzero(fail)[0]
     if len(fails):
         nearest = u[fails[np.argmin(np.linalg.norm(u[fails], axis=1))]]
-    return est, se, int((g < 0).sum()), hist, spent, levels, nearest
+    return {"estimate": prob, "se": se, "se_au_beck": se_ab, "failures": int(fail.sum()),
+            "history": hist, "runs": spent, "levels": levels, "nearest": nearest,
+            "n_first": n_first, "samples_per_level": sizes,
+            "ancestors": int(len(np.unique(eve[fail])))}
+
+
+def _plan_steps(g_sorted, n_seeds: int, left: int, p0: float, max_levels: int = 6) -> int:
+    """Chain length (samples per chain, the seed included) of the next level, so that the
+    levels still needed share the ``left`` budget: their number from the current level's
+    sorted margins, the p0 quantile and the p0^2 one extrapolated log-linearly to g = 0
+    (at least 2 while no sample of this level fails, at most ``max_levels``); the last
+    level gets all that is left. Below 2 there is no budget for another level."""
+    n = len(g_sorted)
+    k = max(5, int(round(p0 * p0 * n)))
+    b, t2 = g_sorted[n_seeds - 1], g_sorted[min(k, n) - 1]
+    if t2 <= 0:  # at least a p0^2 share of this level fails: the next level is the last
+        m_rem = 1
+    else:
+        if b > t2:
+            slope = (math.log(n_seeds / n) - math.log(k / n)) / (b - t2)
+            log_f0 = math.log(k / n) - slope * t2  # log P(g < 0 | this level)
+            m_rem = math.ceil((log_f0 - math.log(p0)) / math.log(p0) - 1e-9)
+        else:  # no spread in the tail to extrapolate from
+            m_rem = max_levels
+        m_rem = min(max(m_rem, 1 if (g_sorted < 0).any() else 2), max_levels)
+    n_next = (left + n_seeds) / (1 + (m_rem - 1) * (1 - p0))
+    return int((left + n_seeds) // n_seeds) if m_rem == 1 else int(n_next // n_seeds)
 
 
 def _chain_gamma(ind, p):

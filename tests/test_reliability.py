@@ -96,6 +96,47 @@ def test_same_seed_same_bits():
     assert a.to_dict() == b.to_dict()
 
 
+class Corner:
+    """g(u) = b - min(-u_0, -u_5): failure needs both coordinates deep (a parallel system,
+    not a half-space: FORM is not exact); P = Phi(-b)^2."""
+
+    def __init__(self, b):
+        self.dist, self.configs, self.runs, self.b = ONE, R.configurations(ONE), 0, b
+
+    def value(self, u, cfg):
+        self.runs += len(u)
+        u = np.asarray(u)
+        return self.b - np.minimum(-u[:, 0], -u[:, 5])
+
+
+@pytest.mark.parametrize("beta", [3.09, 3.72, 4.26])  # P = 1e-3, 1e-4, 1e-5
+def test_subset_spends_the_whole_budget(beta):
+    """The levels are planned so that the budget is spent, whatever the number of levels
+    (before: budget / 5 per level, 74 % of the budget at P = 1e-4)."""
+    budget = 3000
+    r = R.estimate(Linear(ONE, {0: (beta, A)}), method="subset", budget=budget, seed=0)
+    assert 0.95 * budget < r.runs <= budget, r.runs
+    assert r.design[0]["levels"] >= 2, r.design  # P <= 1e-3: at least two levels at p0 = 0.1
+
+
+@pytest.mark.parametrize("name, make, p", [
+    ("linear", lambda: Linear(ONE, {0: (3.5, A)}), _phi_tail(3.5)),
+    ("corner", lambda: Corner(2.0), _phi_tail(2.0) ** 2),
+])
+def test_subset_standard_error_is_the_spread_over_seeds_and_its_interval_covers(name, make, p):
+    """Over 100 seeds: the median of the estimator's own relative standard error is the
+    relative spread of its estimates (within 25 %: about 3 standard errors of a spread
+    measured on 100 draws), and its 95 % intervals hold the true P at least 88 times (3
+    binomial standard deviations below 95)."""
+    runs = [R.estimate(make(), method="subset", budget=3000, seed=s) for s in range(100)]
+    est = np.array([r.estimate for r in runs])
+    spread = est.std(ddof=1) / p
+    own = np.median([r.rel_std_error for r in runs])
+    assert 0.8 <= own / spread <= 1.25, (own, spread)
+    covered = sum(r.interval[0] <= p <= r.interval[1] for r in runs)
+    assert covered >= 88, covered
+
+
 def test_no_failure_gives_an_upper_bound_not_zero():
     r = R.estimate(Linear(ONE, {}), method="subset", budget=2_000, seed=0)
     assert r.estimate == 0 and r.n_failures == 0
