@@ -10,7 +10,10 @@
 (its chunks are read, so an interrupted sweep counts what it finished). For every case
 (requirement) and method, the estimator runs ``--seeds`` times with ``--budget`` rollouts;
 the JSON holds the brute-force count with its exact 95 % interval, every estimate with its
-interval, and the spread and the coverage of the estimator's own intervals.
+interval, the spread and the coverage of the estimator's own intervals, and plain Monte
+Carlo at the default method's median runs (the brute force cut into disjoint batches).
+``--methods subset --keep OLD.json`` re-runs the default only and keeps the other methods'
+runs from an earlier output.
 """
 
 from __future__ import annotations
@@ -29,7 +32,10 @@ DIST = dict(onset_min=1.0, onset_max=3.0)
 T_FINAL = 6.0
 
 
-def brute_force(folder: str, cases) -> dict:
+def brute_force(folder: str, cases, indicators: dict | None = None) -> dict:
+    """Per case: n, failures, P and the exact 95 % Clopper-Pearson interval of the sweep's
+    chunks in ``folder``; ``indicators`` (if given) gets each case's failure flags, in the
+    sweep's scenario order."""
     from spacejax.metrics import Metrics
     from spacejax.requirements import margin_of_metrics, parse_requirement
     from spacejax.signoff import clopper_pearson_upper
@@ -47,7 +53,10 @@ def brute_force(folder: str, cases) -> dict:
     for text in cases:
         r = parse_requirement(text)
         margin = margin_of_metrics(r, m, np)
-        k = int(np.sum(margin < 0 if r.op in ("<=", ">=") else margin <= 0))
+        fails = np.asarray(margin < 0 if r.op in ("<=", ">=") else margin <= 0)
+        if indicators is not None:
+            indicators[text] = fails
+        k = int(np.sum(fails))
         lo = 0.0 if k == 0 else 1 - clopper_pearson_upper(n - k, n, 0.975)
         out[text] = {"n": n, "failures": k, "p": k / n, "interval": [lo, clopper_pearson_upper(
             k, n, 0.975)]}
@@ -65,15 +74,33 @@ def main(argv=None) -> int:
                    help="seeds for the methods after the first")
     p.add_argument("--summary-only", action="store_true",
                    help="re-read --brute and re-summarise the runs already in --out")
+    p.add_argument("--keep", metavar="JSON",
+                   help="keep the runs of the methods not in --methods from this earlier "
+                        "output (e.g. the importance-sampling methods, not re-run)")
     a = p.parse_args(argv)
+    bad = None
+    if a.budget < 1:
+        bad = f"--budget {a.budget} is invalid: must be a positive number of rollouts"
+    elif a.seeds < 1:
+        bad = f"--seeds {a.seeds} is invalid: at least 1 seed for the first method"
+    elif a.seeds_other < 0:
+        bad = f"--seeds-other {a.seeds_other} is invalid: 0 or more seeds"
+    elif a.keep and not os.path.isfile(a.keep):
+        bad = f"--keep {a.keep} is invalid: no such file (an earlier --out of this script)"
+    if bad:
+        print(f"{p.prog}: {bad}", file=sys.stderr)
+        return 2
+    flags: dict = {}
     if a.summary_only:
         with open(a.out) as fh:
             doc = json.load(fh)
-        doc["brute_force"] = brute_force(a.brute, CASES)
+        doc["brute_force"] = brute_force(a.brute, CASES, flags)
+        doc = summarise(doc, flags)
         with open(a.out, "w") as fh:
-            json.dump(summarise(doc), fh, indent=1)
-        for row in summarise(doc)["table"]:
+            json.dump(doc, fh, indent=1)
+        for row in doc["table"]:
             print(json.dumps(row))
+        print(json.dumps(doc["plain_mc_equal_runs"]))
         return 0
     import jax
 
@@ -81,10 +108,14 @@ def main(argv=None) -> int:
     import spacejax as sj
     from spacejax.reliability import failure_probability
 
-    doc = {"t_final": T_FINAL, "distribution": DIST, "budget": a.budget,
-           "brute_force": brute_force(a.brute, CASES), "runs": []}
-    dist = sj.ScenarioDistribution(**DIST)
     methods = a.methods.split(",")
+    kept = []
+    if a.keep:
+        with open(a.keep) as fh:
+            kept = [r for r in json.load(fh)["runs"] if r["method"] not in methods]
+    doc = {"t_final": T_FINAL, "distribution": DIST, "budget": a.budget,
+           "brute_force": brute_force(a.brute, CASES, flags), "runs": list(kept)}
+    dist = sj.ScenarioDistribution(**DIST)
     for case in CASES:
         for mi, method in enumerate(methods):
             for seed in range(a.seeds if mi == 0 else a.seeds_other):
@@ -95,14 +126,35 @@ def main(argv=None) -> int:
                        "interval": list(r.interval), "rel_std_error": r.rel_std_error,
                        "runs": r.runs, "n_failures": r.n_failures, "wall_s":
                        time.perf_counter() - t0, "message": r.message}
+                if method == "subset":
+                    d = r.design[0]
+                    row.update(levels=d["levels"], samples_per_level=d["samples_per_level"],
+                               ancestors=d["ancestors"], rel_std_error_au_beck=(
+                                   d["std_error_au_beck"] / r.estimate if r.estimate > 0
+                                   else None))
                 doc["runs"].append(row)
                 print(json.dumps(row), file=sys.stderr, flush=True)
                 with open(a.out, "w") as fh:
-                    json.dump(summarise(doc), fh, indent=1)
+                    json.dump(summarise(doc, flags), fh, indent=1)
     return 0
 
 
-def summarise(doc: dict) -> dict:
+def plain_mc_at(flags: dict, runs: int) -> dict:
+    """Plain Monte Carlo at ``runs`` runs, measured: the brute-force scenarios cut into
+    disjoint batches of ``runs`` (in the sweep's order); per case the relative spread
+    (std / P over the batches) and the share of batches that saw no failure."""
+    out = {}
+    for case, f in flags.items():
+        nb = len(f) // runs
+        est = f[:nb * runs].reshape(nb, runs).mean(axis=1)
+        p = f.mean()
+        out[case] = {"runs": int(runs), "batches": int(nb),
+                     "rel_spread": float(est.std(ddof=1) / p) if p > 0 else None,
+                     "no_failure_share": float(np.mean(est == 0))}
+    return out
+
+
+def summarise(doc: dict, flags: dict | None = None) -> dict:
     """Per case and method: median, spread (min, max), median relative SE, coverage of the
     brute-force probability by the estimator's intervals, and whether the median estimate
     lies in the brute-force interval."""
@@ -118,10 +170,15 @@ def summarise(doc: dict) -> dict:
                       "median": float(np.median(est)), "min": float(est.min()),
                       "max": float(est.max()),
                       "median_rel_se": float(np.median([r["rel_std_error"] for r in rows])),
+                      "spread": float(est.std(ddof=1) / bf["p"]) if len(rows) > 1 else None,
                       "median_runs": float(np.median([r["runs"] for r in rows])),
                       "coverage": float(cover), "inside_brute_interval": float(inside),
                       "median_wall_s": float(np.median([r["wall_s"] for r in rows]))})
-    return {**doc, "table": table}
+    doc = {**doc, "table": table}
+    first = [r for r in doc["runs"] if r["method"] == "subset"]
+    if flags and first:
+        doc["plain_mc_equal_runs"] = plain_mc_at(flags, int(np.median([r["runs"] for r in first])))
+    return doc
 
 
 if __name__ == "__main__":
