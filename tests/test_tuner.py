@@ -196,13 +196,41 @@ def _cli(args, **kw):
     return subprocess.run(CLI + args, capture_output=True, text=True, cwd=ROOT, **kw)
 
 
-@pytest.mark.parametrize("extra", [["--budget", "0"], ["--method", "adam"],
-                                   ["--lam-hat0", "1,x"], ["--max-tau", "-1"],
-                                   ["--minibatch", "7"], ["--cpu-devices", "999"],
-                                   ["--t-final", "nan"], ["--lam-bounds", "0.5,0.1"],
-                                   ["--lam-bounds", "0.1"]])
-def test_bad_options_exit_2_with_one_line(tmp_path, extra):
-    r = _cli(["--out", str(tmp_path / "o")] + extra)
+_BAD_OPTIONS = [["--budget", "0"], ["--method", "adam"], ["--lam-hat0", "1,x"],
+                ["--max-tau", "-1"], ["--minibatch", "7"], ["--cpu-devices", "999"],
+                ["--t-final", "nan"], ["--lam-bounds", "0.5,0.1"], ["--lam-bounds", "0.1"]]
+
+
+@pytest.mark.parametrize("extra", _BAD_OPTIONS)
+def test_bad_options_exit_2_with_one_line(tmp_path, capsys, extra):
+    """In this process (tuning.cli.main, as ``python -m tuning.optimize`` runs it): each
+    started interpreter costs ~2 s of CPU importing JAX; the next test runs the real
+    command line once. A warning would be a second stderr line there, so none may be
+    issued here either."""
+    import signal
+    import warnings
+
+    from spacejax import _interrupt
+    from tuning import cli
+
+    handler, state = signal.getsignal(signal.SIGINT), dict(_interrupt._state)
+    try:
+        with warnings.catch_warnings(record=True) as w:
+            warnings.simplefilter("always")
+            rc = cli.main(CLI[3:] + ["--out", str(tmp_path / "o")] + extra)
+    finally:  # main() installs the Ctrl-C flag handler; give pytest its own back
+        signal.signal(signal.SIGINT, handler)
+        _interrupt._state.update(state)
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("python -m tuning.optimize: error:"), err
+    assert [str(x.message) for x in w] == []
+    assert not (tmp_path / "o" / "config.json").exists()
+
+
+def test_bad_option_exits_2_with_one_line_from_the_command_line(tmp_path):
+    r = _cli(["--out", str(tmp_path / "o")] + _BAD_OPTIONS[0])
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("python -m tuning.optimize: error:"), r.stderr
