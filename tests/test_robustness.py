@@ -277,3 +277,65 @@ def test_a_gains_file_that_missed_its_goals_warns_when_loaded(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         sj.load_gains(str(p))  # met: no warning
+
+
+@pytest.mark.slow
+def test_start_transient_check_bounds_the_full_horizon_torque_and_counts_its_cost():
+    """The start-transient check (TuneConfig.start_set) runs its scenarios over the first
+    start_horizon seconds: a candidate's max|tau| there is a lower bound of its full-horizon
+    one, scenario by scenario; its cost is counted as that share of a full rollout; the
+    paper's own start ratio is at most 1 (before the margin's rescaling); and a candidate's
+    torque ratio becomes the larger of the minibatch's and the start's."""
+    from tuning.config import quick_config
+    from tuning.engine import population_metrics
+    from tuning.tuner import Tuner
+
+    c = quick_config(delta=[0.05, 0.08], start_set=16, start_horizon=1.0)
+    tu = Tuner(c)
+    tu.setup()
+    ctx = tu.ctx
+    assert len(ctx.start) == 16 and ctx.start_comp.tolist() == [0] * 8 + [1] * 8
+    lam0 = np.asarray(ctx.start.lam_hat0)
+    assert c.lam_hat0_range[0] <= lam0[:8].min() and lam0[:8].max() <= c.lam_hat0_range[1]
+    assert 0.25 <= lam0[8:].min() < c.lam_hat0_range[0]  # the initial member's range
+    theta = ctx.theta0.copy()
+    theta[0] += 1.0  # k11 x e: a larger start transient
+    thetas = np.stack([ctx.theta0, theta])
+    s0 = ctx.spent
+    r = ctx.start_ratios(thetas)
+    assert ctx.spent - s0 == pytest.approx(2 * 16 * 1.0 / c.t_final)
+    assert r[0] <= ctx.start_scale * (1 + 1e-12)
+    short = population_metrics(thetas, ctx.start, ctx.delta, ctx.start_settings)
+    full = population_metrics(thetas, ctx.start, ctx.delta, ctx.settings)
+    it = I["max_tau"]
+    assert np.all(short[..., it] <= full[..., it] * (1 + 1e-6))
+    assert np.any(short[..., it] < full[..., it])  # the horizon is really shorter
+    terms = ctx.values(thetas, 0, count=False)
+    rat, _ = ctx.score(terms[1], 0)
+    with_start, _ = ctx.score(terms[1], 0, r[1])
+    assert with_start["tau"] == pytest.approx(max(rat["tau"], r[1]))
+    assert with_start["start_tau"] == pytest.approx(r[1])
+    assert ctx.score(terms[1], 0, None)[0] == rat
+
+
+@pytest.mark.parametrize("over, words", [
+    (dict(start_set=25), "start_set = 25 is invalid: must be 0 or an even number >= 16"),
+    (dict(start_set=8), "start_set = 8 is invalid: must be 0 or an even number >= 16"),
+    (dict(start_set=16, start_horizon=60.0), "start_horizon = 60.0 is invalid: must be in"),
+    (dict(start_set=16, start_margin=1.0), "start_margin = 1.0 is invalid: must be in [0, 1)"),
+])
+def test_start_set_settings_are_checked(over, words):
+    from tuning.config import quick_config
+
+    with pytest.raises(ValueError) as e:
+        quick_config(delta=[0.05, 0.08], **over)
+    assert words in str(e.value)
+
+
+def test_optimize_refuses_a_start_horizon_beyond_the_run_in_one_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "tuning.optimize", "--quick", "--out",
+                        str(tmp_path / "o"), "--start-set", "16", "--start-horizon", "60"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--start-horizon 60" in lines[0] and "[0.004, 6] s" in lines[0]

@@ -36,7 +36,7 @@ _CONFIG_FLAGS = ("method", "budget", "population", "minibatch", "train_set", "si
                  "mu", "split", "t_final", "dt", "dtype", "seed", "holdout", "holdout_seed",
                  "delta_scenarios", "v0_max", "objective", "group_min", "mixture", "select_set",
                  "member_margin", "components", "grad_estimator", "directions", "smooth_sigma",
-                 "robustness")
+                 "robustness", "start_set", "start_horizon", "start_margin")
 
 
 def parser():
@@ -98,28 +98,34 @@ def parser():
       help=f"smoothing: scale in theta units (default {d.smooth_sigma:g})")
     from .search import OBJECTIVES
 
-    r = p.add_argument_group("robustness (tuning.robustness; docs/tuning.md)")
-    r.add_argument("--objective", choices=OBJECTIVES, default=None,
-                   help=f"what the search minimises: the pooled mean ITAE ratio, the worst "
-                        f"scenario group's, or the mean of the worse half (default {d.objective})")
-    r.add_argument("--group-min", type=int, default=None,
-                   help=f"smallest scenario group the objective counts (default {d.group_min})")
-    r.add_argument("--mixture", type=float, default=None,
-                   help=f"share of every training minibatch from the shifted family "
-                        f"(default {d.mixture:g}; 0: the training distribution alone)")
-    r.add_argument("--select-set", type=int, default=None,
-                   help=f"validation-mixture scenarios the finalists are re-scored on "
-                        f"(default {d.select_set}; 0: the training set)")
-    r.add_argument("--member-margin", type=float, default=None,
-                   help=f"with --mixture: margin of the ratio constraints on each shifted member "
-                        f"(default {d.member_margin:g}: the goals themselves)")
     from .config import COMPONENTS
 
-    r.add_argument("--components", choices=COMPONENTS, default=None,
-                   help=f"with --mixture: where the ratio constraints hold (default {d.components})")
-    r.add_argument("--robustness", type=int, default=None,
-                   help=f"scenarios per shifted distribution in the report (default "
-                        f"{d.robustness}; >= 1)")
+    r = p.add_argument_group("robustness (tuning.robustness; docs/tuning.md)")
+    for flag, kind, text in [
+            ("--objective", OBJECTIVES, f"what the search minimises: the pooled mean ITAE ratio, "
+             f"the worst scenario group's, or the mean of the worse half (default {d.objective})"),
+            ("--group-min", int, f"smallest scenario group the objective counts (default "
+             f"{d.group_min})"),
+            ("--mixture", float, f"share of every training minibatch from the shifted family "
+             f"(default {d.mixture:g}; 0: the training distribution alone)"),
+            ("--select-set", int, f"validation-mixture scenarios the finalists are re-scored on "
+             f"(default {d.select_set}; 0: the training set)"),
+            ("--member-margin", float, f"with --mixture: margin of the ratio constraints on each "
+             f"shifted member (default {d.member_margin:g}: the goals themselves)"),
+            ("--components", COMPONENTS, f"with --mixture: where the ratio constraints hold "
+             f"(default {d.components})"),
+            ("--start-set", int, f"scenarios of the start-transient torque check, run over the "
+             f"first --start-horizon seconds only (default {d.start_set}; 0: none)"),
+            ("--start-horizon", float, f"horizon of the start-transient check [s] (default "
+             f"{d.start_horizon:g})"),
+            ("--start-margin", float, f"margin of the start-transient torque limit (default "
+             f"{d.start_margin:g})"),
+            ("--robustness", int, f"scenarios per shifted distribution in the report (default "
+             f"{d.robustness}; >= 1)")]:
+        if isinstance(kind, tuple):
+            r.add_argument(flag, choices=kind, default=None, help=text)
+        else:
+            r.add_argument(flag, type=kind, default=None, help=text)
     g = p.add_argument_group("goals (ratios to the paper's gains on the same scenarios)")
     gd = d.goals
     for flag, field in _GOAL_FLAGS:

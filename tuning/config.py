@@ -26,6 +26,9 @@ DELTA_SEED_OFFSET = 20011
 #: seed + SELECT_SEED_OFFSET (its base part) + 101 i (its members)
 MIXTURE_SEED_OFFSET = 30011
 SELECT_SEED_OFFSET = 40009
+#: the start-transient set (TuneConfig.start_set): seed + START_SEED_OFFSET (its base part)
+#: + 101 i (its members)
+START_SEED_OFFSET = 50021
 
 #: the training (and held-out) distribution: broader than spacejax.sweep's default, since
 #: tuned gains are judged on scenarios the tuner never saw: earlier onsets, more and longer
@@ -112,6 +115,14 @@ class TuneConfig:
         true-sign values with ``directions`` pairs at scale ``smooth_sigma`` for the
         constraints) or "smooth" (smoothing for every term); docs/tuning.md section 5.
       robustness: scenarios per shifted distribution in the report's robustness table.
+      start_set, start_horizon, start_margin: the start-transient torque check: every
+        candidate also runs ``start_set`` scenarios (half of the training distribution, half
+        of the ``initial`` member, seeds of their own; 0: no check) over the first
+        ``start_horizon`` seconds only, and the tail of its max|tau| there, on each half,
+        is held to the torque goal
+        tightened by ``start_margin`` against the paper's full-horizon tail on the same
+        scenarios (docs/tuning.md section 9: the tuned torque tail comes from the start
+        when lam_hat(0) is small).
     """
 
     method: str = "cmaes"
@@ -145,6 +156,9 @@ class TuneConfig:
     select_set: int = 0
     member_margin: float | None = 0.0
     components: str = "members"
+    start_set: int = 0
+    start_horizon: float = 0.5
+    start_margin: float = 0.05
     grad_estimator: str = "tanh"
     directions: int = 8
     smooth_sigma: float = 0.1
@@ -193,6 +207,19 @@ class TuneConfig:
         if self.components not in COMPONENTS:
             raise ValueError(f"components = {self.components!r} is invalid: must be one of "
                              f"{', '.join(COMPONENTS)}")
+        _int("start_set", self.start_set, 0)
+        if self.start_set % 2 or 0 < self.start_set < 16:
+            raise ValueError(f"start_set = {self.start_set} is invalid: must be 0 or an even "
+                             f"number >= 16 (half from the training distribution, half from "
+                             f"the 'initial' member)")
+        if isinstance(self.start_horizon, bool) or not isinstance(self.start_horizon, (int, float)) \
+                or not (math.isfinite(self.start_horizon) and
+                        2 * self.dt <= self.start_horizon <= self.t_final):
+            raise ValueError(f"start_horizon = {self.start_horizon!r} is invalid: must be in "
+                             f"[2 dt, t_final] = [{2 * self.dt:g}, {self.t_final:g}] s")
+        if isinstance(self.start_margin, bool) or not isinstance(self.start_margin, (int, float)) \
+                or not 0 <= self.start_margin < 1:
+            raise ValueError(f"start_margin = {self.start_margin!r} is invalid: must be in [0, 1)")
         if self.select_set % self.minibatch:
             raise ValueError(f"select_set = {self.select_set} is invalid: must be a multiple of "
                              f"minibatch ({self.minibatch})")
@@ -246,18 +273,22 @@ class TuneConfig:
         for i, m in enumerate(FAMILY):
             out[f"training mixture ({m.name})"] = s + MIXTURE_SEED_OFFSET + 101 * i
             out[f"validation mixture ({m.name})"] = s + SELECT_SEED_OFFSET + 101 * (i + 1)
+        if self.start_set:
+            out["start set"] = s + START_SEED_OFFSET
+            i = [m.name for m in FAMILY].index("initial")
+            out["start set (initial)"] = s + START_SEED_OFFSET + 101 * (i + 1)
         return out
 
     def mixture_seeds(self, kind: str) -> list:
-        """(base, member 1, ...) seeds of the training ("train") or validation ("select")
-        mixture."""
+        """(base, member 1, ...) seeds of the training ("train"), validation ("select") or
+        start-transient ("start") mixture."""
         from .robustness import FAMILY
 
         s = int(self.seed)
         if kind == "train":
             return [s] + [s + MIXTURE_SEED_OFFSET + 101 * i for i in range(len(FAMILY))]
-        return [s + SELECT_SEED_OFFSET] + [s + SELECT_SEED_OFFSET + 101 * (i + 1)
-                                           for i in range(len(FAMILY))]
+        off = SELECT_SEED_OFFSET if kind == "select" else START_SEED_OFFSET
+        return [s + off] + [s + off + 101 * (i + 1) for i in range(len(FAMILY))]
 
     def goals_(self) -> Goals:
         return Goals(**self.goals)
@@ -303,4 +334,4 @@ def quick_config(**over) -> TuneConfig:
 
 __all__ = ["TuneConfig", "quick_config", "TRAIN_DIST", "LAM_HAT0_RANGE", "V0_MAX",
            "HOLDOUT_SEED_OFFSET", "DELTA_SEED_OFFSET", "MIXTURE_SEED_OFFSET",
-           "SELECT_SEED_OFFSET", "MAX_BUDGET"]
+           "SELECT_SEED_OFFSET", "START_SEED_OFFSET", "MAX_BUDGET"]

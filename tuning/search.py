@@ -65,7 +65,8 @@ class Context:
     def __init__(self, train, delta, theta0, settings: RolloutSettings, goals: Goals,
                  *, minibatch: int, population: int, devices=None, log=None,
                  objective: str = "mean", group_min: int = 16, select=None,
-                 components=None, select_components=None, member_margin=None):
+                 components=None, select_components=None, member_margin=None,
+                 start=None, start_components=None, start_settings=None, start_margin=0.05):
         n = len(train)
         if minibatch < 1 or n % minibatch:
             raise ValueError(f"minibatch = {minibatch!r} is invalid: must divide the training "
@@ -110,6 +111,58 @@ class Context:
         self.select_comp = (comp if select is None else
                             (np.zeros(len(select), int) if select_components is None
                              else np.asarray(select_components, int)))
+        self._init_start(start, start_components, start_settings, start_margin)
+
+    # -- the start transient (TuneConfig.start_set) -----------------------------------------
+    def _init_start(self, start, components, settings, margin):
+        """The start-transient torque check: ``start`` scenarios simulated over the short
+        horizon of ``settings`` only. The tuned gains' torque tail is set by the first
+        second when the controller starts far from the truth (lam_hat(0) small: tau ~
+        1/lam_hat), and that tail is what a few scenarios per minibatch cannot hold; a short
+        rollout costs t_start / t_final of a full one, so many scenarios are cheap. The
+        paper's torque tail per component comes from full-horizon rollouts (once); a
+        candidate's max|tau| over the start is a lower bound of its full-horizon one."""
+        self.start = start
+        if start is None:
+            return
+        self.start_settings = settings
+        self.start_comp = (np.zeros(len(start), int) if components is None
+                           else np.asarray(components, int))
+        self.start_cost = float(settings.t_final) / float(self.settings.t_final)
+        full = population_metrics(self.theta0[None], start, self.delta, self.settings,
+                                  devices=self.devices)[0]
+        itau = _I["max_tau"]
+        share = self.goals.tau_tail
+        self.start_ref = {int(c): tail_mean(full[self.start_comp == c, itau], share)
+                          for c in np.unique(self.start_comp)}
+        # the start ratio is compared with the torque limit of the training distribution
+        # (goals.tau (1 - margin)): rescale so that it is held to goals.tau (1 - start_margin)
+        self.start_scale = (1.0 - self.goals.margins()["tau"]) / (1.0 - float(margin))
+
+    def start_ratios(self, thetas):
+        """(P,) largest start-transient torque-tail ratio over the start set's components
+        (candidate's start tail / the paper's full-horizon tail, scaled to the torque
+        limit), or None without a start set."""
+        if self.start is None:
+            return None
+        thetas = np.atleast_2d(np.asarray(thetas, float))
+        terms = population_metrics(thetas, self.start, self.delta, self.start_settings,
+                                   devices=self.devices)
+        self.spent += thetas.shape[0] * len(self.start) * self.start_cost
+        itau, share = _I["max_tau"], self.goals.tau_tail
+        out = np.zeros(thetas.shape[0])
+        for i, t in enumerate(terms):
+            tau = np.where(np.isfinite(t[:, itau]), t[:, itau], np.inf)
+            out[i] = max(tail_mean(tau[self.start_comp == c], share) / ref
+                         for c, ref in self.start_ref.items()) * self.start_scale
+        return out
+
+    @staticmethod
+    def with_start(rat: dict, start) -> dict:
+        """``rat`` with its torque ratio the larger of itself and the start ratio."""
+        if start is None:
+            return rat
+        return dict(rat, tau=max(rat["tau"], float(start)), start_tau=float(start))
 
     def _eval(self, thetas, batch) -> np.ndarray:
         thetas = np.atleast_2d(np.asarray(thetas, float))
@@ -155,9 +208,12 @@ class Context:
                 rat[k] = max(rat[k], rc[k] * (scale.get(k, 1.0) if c > 0 else 1.0))
         return rat
 
-    def score(self, terms, part: int) -> tuple[dict, tuple]:
+    def score(self, terms, part: int, start=None) -> tuple[dict, tuple]:
+        """Ratios and rank key of one candidate's terms on minibatch ``part``; ``start``:
+        its :meth:`start_ratios` value, if any."""
         rat = ratios(self.stats(terms), self.ref[part])
         rat = self.component_ratios(rat, terms, self.ref_terms[part], self.comp[part])
+        rat = self.with_start(rat, start)
         rat["objective"] = objective_value(self.objective, terms, self.ref_terms[part],
                                            self.masks[part], rat["itae"], self.group_min)
         return rat, rank_key(rat, self.goals)
@@ -168,11 +224,13 @@ class Context:
         thetas = np.atleast_2d(thetas)
         per = [self._eval(thetas, b) for b in self.select_parts]
         self.spent += thetas.shape[0] * self.minibatch * len(self.select_parts)
+        start = self.start_ratios(thetas)
         out = []
         for i in range(thetas.shape[0]):
             terms = np.concatenate([per[k][i] for k in range(len(self.select_parts))])
             rat = ratios(self.stats(terms), self.select_ref)
             rat = self.component_ratios(rat, terms, self.select_ref_terms, self.select_comp)
+            rat = self.with_start(rat, None if start is None else start[i])
             rat["objective"] = objective_value(self.objective, terms, self.select_ref_terms,
                                                self.select_masks, rat["itae"], self.group_min)
             out.append((rat, rank_key(rat, self.goals)))
@@ -275,7 +333,9 @@ class CMAES:
         zs = np.stack([self.opt.ask() for _ in range(self.opt.population_size)])
         xs = np.stack([self.full(z) for z in zs])
         terms = ctx.values(xs, part)
-        scored = [ctx.score(t, part) for t in terms]
+        start = ctx.start_ratios(xs)
+        scored = [ctx.score(t, part, None if start is None else start[i])
+                  for i, t in enumerate(terms)]
         viol = [violation(r, ctx.goals) for r, _ in scored]
         if self.eps0 is None:  # the first generation sets the starting tolerance
             finite = [v for v in viol if math.isfinite(v)]
@@ -320,10 +380,11 @@ class RandomSearch:
         part = self.gen % len(ctx.parts)
         xs = self.theta0 + self.sigma * self.rng.standard_normal((self.population, N_THETA))
         terms = ctx.values(xs, part)
+        start = ctx.start_ratios(xs)
         self.gen += 1
         out = []
-        for x, t in zip(xs, terms):
-            rat, key = ctx.score(t, part)
+        for i, (x, t) in enumerate(zip(xs, terms)):
+            rat, key = ctx.score(t, part, None if start is None else start[i])
             out.append(Candidate(x, rat, key, ctx.spent, self.name, part))
         return out
 
@@ -437,7 +498,8 @@ class GradientAL:
             jac = np.zeros((len(val), len(TERMS), N_THETA))
         else:
             val, jac = ctx.grads(self.theta, part)
-        rat, key = ctx.score(val, part)
+        start = ctx.start_ratios(self.theta[None])
+        rat, key = ctx.score(val, part, None if start is None else start[0])
         cand = Candidate(self.theta.copy(), rat, key, ctx.spent, self.name, part)
         parts = batch_gradients(val, jac, ctx.ref[part], ctx.goals)
         if parts and self.estimator != "tanh":

@@ -43,6 +43,8 @@ def training_set(config: TuneConfig, kind: str = "train"):
     from .robustness import base_fields, mixture
 
     c = config
+    if kind == "start":
+        return start_set(c)
     n = c.train_set if kind == "train" else c.select_set
     seeds = c.mixture_seeds(kind)
     if not c.mixture:
@@ -50,6 +52,25 @@ def training_set(config: TuneConfig, kind: str = "train"):
     sc, comp = mixture(c.distribution(), seeds, n, c.minibatch, c.mixture,
                        base=base_fields(c), t_final=float(c.t_final))
     return sc, constraint_groups(c, comp)
+
+
+def start_set(config: TuneConfig):
+    """(scenarios, component) of the start-transient check: half of ``start_set`` from the
+    training distribution (component 0), half from the ``initial`` member of
+    :data:`tuning.robustness.FAMILY` (component 1), seeds of their own. The start
+    transient is where the controller's initial state acts; what the other members shift
+    (faults, onsets, payload, references) acts later and is held by the minibatches."""
+    from .robustness import NAMES, base_fields, concat, family
+    from spacejax.sweep import sample_scenarios
+
+    c = config
+    seeds = c.mixture_seeds("start")
+    half = c.start_set // 2
+    init = family(["initial"])[0]
+    own = sample_scenarios(seeds[0], c.start_set - half, c.distribution()).numpy()
+    mem = sample_scenarios(seeds[1 + NAMES.index("initial")], half,
+                           init.distribution(base_fields(c), float(c.t_final))).numpy()
+    return concat([own, mem]), np.repeat([0, 1], [c.start_set - half, half])
 
 
 def constraint_groups(config: TuneConfig, comp) -> np.ndarray:
@@ -125,15 +146,21 @@ class Tuner:
         self.init_note = init.note
         train, comp = training_set(c)
         select, sel_comp = training_set(c, "select") if c.select_set else (None, None)
+        start, start_comp = training_set(c, "start") if c.start_set else (None, None)
         self.log(f"training set: {c.train_set} scenarios in minibatches of {c.minibatch}"
                  + (f" ({mixture_text(c)})" if c.mixture else "")
                  + (f"; validation mixture of {c.select_set}" if select is not None else "")
+                 + (f"; start-transient set of {c.start_set} ({c.start_horizon:g} s)"
+                    if start is not None else "")
                  + "; reference (paper gains) ...")
         self.ctx = search.Context(train, delta, init.theta, self.settings(), c.goals_(),
                                   minibatch=c.minibatch, population=c.population,
                                   devices=self.devices, log=self.log, objective=c.objective,
                                   group_min=c.group_min, select=select, components=comp,
-                                  select_components=sel_comp, member_margin=c.member_margin)
+                                  select_components=sel_comp, member_margin=c.member_margin,
+                                  start=start, start_components=start_comp,
+                                  start_settings=self.start_settings(),
+                                  start_margin=c.start_margin)
         self.method = self._make_method(init.theta)
         self.timing["setup_s"] = time.perf_counter() - t0
 
@@ -145,6 +172,12 @@ class Tuner:
               "hybrid": dict(split=c.split, sigma0=c.sigma0, lr=c.lr, mu=c.mu, **est)}[c.method]
         return search.make_method(c.method, theta0, budget=c.budget, population=c.population,
                                   seed=c.seed, **kw)
+
+    def start_settings(self) -> RolloutSettings:
+        """The training settings over the start-transient horizon."""
+        import dataclasses
+
+        return dataclasses.replace(self.settings(), t_final=float(self.config.start_horizon))
 
     @property
     def delta(self) -> np.ndarray:
