@@ -230,7 +230,10 @@ def _terms(r, q, qd, tau, psi, th0):
 
 
 # The tests need no optimised code, and XLA's CPU back end is the slow part of the suite.
-_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+# Without the (MLIR) fusion emitters the _terms_batch program compiles in about half the
+# CPU time (measured: 8.5 -> 4.7 s on the 2-core VM); the results are checked the same way.
+_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True,
+                 "xla_cpu_use_fusion_emitters": False}
 _terms_batch = jax.jit(jax.vmap(_terms), compiler_options=_FAST_COMPILE)
 
 
