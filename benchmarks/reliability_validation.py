@@ -72,17 +72,22 @@ def main(argv=None) -> int:
     p.add_argument("--methods", default="subset,form-is,cross-entropy")
     p.add_argument("--seeds-other", type=int, default=3,
                    help="seeds for the methods after the first")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="the seeds are first-seed, first-seed + 1, ...")
     p.add_argument("--summary-only", action="store_true",
                    help="re-read --brute and re-summarise the runs already in --out")
     p.add_argument("--keep", metavar="JSON",
-                   help="keep the runs of the methods not in --methods from this earlier "
-                        "output (e.g. the importance-sampling methods, not re-run)")
+                   help="keep the runs of this earlier output that are not re-run (other "
+                        "methods, other seeds): e.g. the importance-sampling methods, or "
+                        "seeds 0-9 when adding 10-19")
     a = p.parse_args(argv)
     bad = None
     if a.budget < 1:
         bad = f"--budget {a.budget} is invalid: must be a positive number of rollouts"
     elif a.seeds < 1:
         bad = f"--seeds {a.seeds} is invalid: at least 1 seed for the first method"
+    elif a.first_seed < 0:
+        bad = f"--first-seed {a.first_seed} is invalid: must be >= 0"
     elif a.seeds_other < 0:
         bad = f"--seeds-other {a.seeds_other} is invalid: 0 or more seeds"
     elif a.keep and not os.path.isfile(a.keep):
@@ -100,6 +105,8 @@ def main(argv=None) -> int:
             json.dump(doc, fh, indent=1)
         for row in doc["table"]:
             print(json.dumps(row))
+        for row in doc["table_seeds_0_9"]:
+            print("seeds 0-9:", json.dumps(row))
         print(json.dumps(doc["plain_mc_equal_runs"]))
         return 0
     import jax
@@ -109,16 +116,19 @@ def main(argv=None) -> int:
     from spacejax.reliability import failure_probability
 
     methods = a.methods.split(",")
+    planned = {(m, a.first_seed + s) for i, m in enumerate(methods)
+               for s in range(a.seeds if i == 0 else a.seeds_other)}
     kept = []
     if a.keep:
         with open(a.keep) as fh:
-            kept = [r for r in json.load(fh)["runs"] if r["method"] not in methods]
+            kept = [r for r in json.load(fh)["runs"] if (r["method"], r["seed"]) not in planned]
     doc = {"t_final": T_FINAL, "distribution": DIST, "budget": a.budget,
            "brute_force": brute_force(a.brute, CASES, flags), "runs": list(kept)}
     dist = sj.ScenarioDistribution(**DIST)
     for case in CASES:
         for mi, method in enumerate(methods):
-            for seed in range(a.seeds if mi == 0 else a.seeds_other):
+            for seed in range(a.first_seed, a.first_seed + (a.seeds if mi == 0
+                                                             else a.seeds_other)):
                 t0 = time.perf_counter()
                 r = failure_probability(case, dist, "smftc", method=method, budget=a.budget,
                                         t_final=T_FINAL, seed=seed)
@@ -155,13 +165,23 @@ def plain_mc_at(flags: dict, runs: int) -> dict:
 
 
 def summarise(doc: dict, flags: dict | None = None) -> dict:
-    """Per case and method: median, spread (min, max), median relative SE, coverage of the
-    brute-force probability by the estimator's intervals, and whether the median estimate
-    lies in the brute-force interval."""
+    """Per case and method: median, (min, max), spread (sample std / P_brute), median
+    relative SE, coverage of the brute-force probability by the estimator's intervals, and
+    the share of estimates inside the brute-force interval; ``table`` over every seed run,
+    ``table_seeds_0_9`` over seeds 0-9 only (the issue's ten)."""
+    doc = {**doc, "table": _table(doc, doc["runs"]),
+           "table_seeds_0_9": _table(doc, [r for r in doc["runs"] if r["seed"] < 10])}
+    first = [r for r in doc["runs"] if r["method"] == "subset"]
+    if flags and first:
+        doc["plain_mc_equal_runs"] = plain_mc_at(flags, int(np.median([r["runs"] for r in first])))
+    return doc
+
+
+def _table(doc: dict, runs: list) -> list:
     table = []
-    keys = sorted({(r["case"], r["method"]) for r in doc["runs"]})
+    keys = sorted({(r["case"], r["method"]) for r in runs})
     for case, method in keys:
-        rows = [r for r in doc["runs"] if r["case"] == case and r["method"] == method]
+        rows = [r for r in runs if r["case"] == case and r["method"] == method]
         est = np.array([r["estimate"] for r in rows])
         bf = doc["brute_force"][case]
         cover = np.mean([r["interval"][0] <= bf["p"] <= r["interval"][1] for r in rows])
@@ -174,11 +194,15 @@ def summarise(doc: dict, flags: dict | None = None) -> dict:
                       "median_runs": float(np.median([r["runs"] for r in rows])),
                       "coverage": float(cover), "inside_brute_interval": float(inside),
                       "median_wall_s": float(np.median([r["wall_s"] for r in rows]))})
-    doc = {**doc, "table": table}
-    first = [r for r in doc["runs"] if r["method"] == "subset"]
-    if flags and first:
-        doc["plain_mc_equal_runs"] = plain_mc_at(flags, int(np.median([r["runs"] for r in first])))
-    return doc
+        ab = [r for r in rows if r.get("rel_std_error_au_beck") is not None]
+        if ab:  # the same runs with the former interval: est +- 1.96 se, Au & Beck's se
+            table[-1].update(
+                median_rel_se_au_beck=float(np.median([r["rel_std_error_au_beck"] for r in ab])),
+                coverage_au_beck_normal=float(np.mean([
+                    abs(r["estimate"] - bf["p"]) <= 1.959963984540054 * r[
+                        "rel_std_error_au_beck"] * r["estimate"] for r in ab])),
+                median_ancestors=float(np.median([r["ancestors"] for r in ab])))
+    return table
 
 
 if __name__ == "__main__":
