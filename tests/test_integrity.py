@@ -294,6 +294,8 @@ def test_paper_refuses_empty_out_unwritable_out_and_huge_horizons(tmp_path, caps
     assert not (tmp_path / "p").exists()
 
 
+@pytest.mark.slow  # ~15 s on 2 quiet cores, 16.5 s under load, with the `whole` sweep it alone
+# needs in the fast subset (10.5 s setup + 4.1 s call, --durations, shared 2-core VM)
 def test_a_full_disk_is_one_line_and_resume_completes(tmp_path, capsys, monkeypatch, whole):
     import spacejax.store as store
 
@@ -321,7 +323,12 @@ def test_a_full_disk_is_one_line_and_resume_completes(tmp_path, capsys, monkeypa
 # -- a clean stop at every phase --------------------------------------------------------------
 
 def _interrupt_at(cmd, delay, cwd):
-    p = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # without the session's compilation cache (tests/conftest.py): the delays are meant to
+    # land in start-up, sampling, compilation and the run of a cold process
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")}
+    p = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=env)
     time.sleep(delay)
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=300)

@@ -404,7 +404,9 @@ def test_cli_default_csv_is_byte_identical_across_chunks_devices_and_resimulates
 
 @pytest.mark.slow  # ~86 s under load (--durations, shared 2-core VM)
 def test_cli_compile_cache_is_filled_and_changes_no_result(tmp_path):
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    # without XLA_FLAGS and without the session's compilation cache (tests/conftest.py)
+    env = {k: v for k, v in os.environ.items() if k not in (
+        "XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")}
     cache = tmp_path / "cache"
     base = [sys.executable, "-m", "spacejax.sweep", "--n", "6", "--t-final", "0.4", "--worst",
             "0", "--quiet"]
