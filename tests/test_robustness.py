@@ -312,7 +312,7 @@ def test_start_transient_check_bounds_the_full_horizon_torque_and_counts_its_cos
     assert np.any(short[..., it] < full[..., it])  # the horizon is really shorter
     terms = ctx.values(thetas, 0, count=False)
     rat, _ = ctx.score(terms[1], 0)
-    with_start, _ = ctx.score(terms[1], 0, r[1])
+    with_start, _ = ctx.score(terms[1], 0, {"start_tau": r[1]})
     assert with_start["tau"] == pytest.approx(max(rat["tau"], r[1]))
     assert with_start["start_tau"] == pytest.approx(r[1])
     assert ctx.score(terms[1], 0, None)[0] == rat
@@ -339,3 +339,45 @@ def test_optimize_refuses_a_start_horizon_beyond_the_run_in_one_line(tmp_path):
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "--start-horizon 60" in lines[0] and "[0.004, 6] s" in lines[0]
+
+
+def test_stress_set_is_deep_faults_under_fast_references_and_counts_in_the_violation():
+    """The stress check (TuneConfig.stress_set): its scenarios come from R.STRESS with the
+    run's own seeds (never a family seed), the same ones every time, stress_set per
+    minibatch; a candidate below the stress success rate is infeasible, by how far."""
+    from tuning.config import quick_config
+    from tuning.problem import Goals, violation
+    from tuning.tuner import stress_set
+
+    c = quick_config(delta=[0.05, 0.08], stress_set=4, select_set=32)
+    a, b = stress_set(c), stress_set(c)
+    assert len(a) == 4 * c.train_set // c.minibatch
+    for x, y in zip(_leaves(a), _leaves(b)):
+        assert np.array_equal(x, y)
+    cols = a.columns()
+    lam = np.where(cols["n_fail"] > 0, np.minimum(cols["lam_1"], cols["lam_2"]), np.nan)
+    assert np.nanmax(lam) <= 0.2 and np.all(cols["amplitude_1"] >= 1.0)
+    sel = stress_set(c, "select")
+    assert not np.array_equal(np.asarray(sel.fault.lam), np.asarray(a.fault.lam))
+    assert stress_set(quick_config(delta=[0.05, 0.08])) is None
+    seeds = c.derived_seeds()
+    assert "stress set" in seeds and not set(seeds.values()) & set(R.SEEDS.values())
+    g = Goals()
+    ok = {"itae": 0.5, "success": 1.0, "tau": 1.0, "chattering": 1.0, "lam": 1.0}
+    assert violation(dict(ok, stress_success=0.9, stress_limit=0.85), g) == 0
+    v1 = violation(dict(ok, stress_success=0.8, stress_limit=0.85), g)
+    v2 = violation(dict(ok, stress_success=0.5, stress_limit=0.85), g)
+    assert 0 < v1 < v2
+
+
+@pytest.mark.parametrize("over, words", [
+    (dict(stress_set=-1), "stress_set = -1 is invalid"),
+    (dict(stress_success=0.0), "stress_success = 0.0 is invalid: must be in (0, 1]"),
+    (dict(stress_success=1.5), "stress_success = 1.5 is invalid: must be in (0, 1]"),
+])
+def test_stress_settings_are_checked(over, words):
+    from tuning.config import quick_config
+
+    with pytest.raises(ValueError) as e:
+        quick_config(delta=[0.05, 0.08], **over)
+    assert words in str(e.value)

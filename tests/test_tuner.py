@@ -40,6 +40,11 @@ class ToyContext:
     stats = search.Context.stats
     rescore = search.Context.rescore
     component_ratios = search.Context.component_ratios
+    extras = search.Context.extras  # no start-transient or stress set: adds nothing
+    with_extra = search.Context.with_extra
+    start_ratios = search.Context.start_ratios
+    stress_rates = search.Context.stress_rates
+    start = stress_parts = None
 
     def __init__(self, a, n=8, population=8):
         self.a = np.asarray(a, float)

@@ -36,7 +36,8 @@ _CONFIG_FLAGS = ("method", "budget", "population", "minibatch", "train_set", "si
                  "mu", "split", "t_final", "dt", "dtype", "seed", "holdout", "holdout_seed",
                  "delta_scenarios", "v0_max", "objective", "group_min", "mixture", "select_set",
                  "member_margin", "components", "grad_estimator", "directions", "smooth_sigma",
-                 "robustness", "start_set", "start_horizon", "start_margin")
+                 "robustness", "start_set", "start_horizon", "start_margin",
+                 "stress_set", "stress_success")
 
 
 def parser():
@@ -120,6 +121,10 @@ def parser():
              f"{d.start_horizon:g})"),
             ("--start-margin", float, f"margin of the start-transient torque limit (default "
              f"{d.start_margin:g})"),
+            ("--stress-set", int, f"stress scenarios (deep faults, fast references) per "
+             f"minibatch, counted for success only (default {d.stress_set}; 0: none)"),
+            ("--stress-success", float, f"success rate the stress scenarios must reach "
+             f"(default {d.stress_success:g})"),
             ("--robustness", int, f"scenarios per shifted distribution in the report (default "
              f"{d.robustness}; >= 1)")]:
         if isinstance(kind, tuple):

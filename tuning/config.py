@@ -29,6 +29,9 @@ SELECT_SEED_OFFSET = 40009
 #: the start-transient set (TuneConfig.start_set): seed + START_SEED_OFFSET (its base part)
 #: + 101 i (its members)
 START_SEED_OFFSET = 50021
+#: the stress set (TuneConfig.stress_set): seed + STRESS_SEED_OFFSET (training), + 1 (the
+#: validation one)
+STRESS_SEED_OFFSET = 60013
 
 #: the training (and held-out) distribution: broader than spacejax.sweep's default, since
 #: tuned gains are judged on scenarios the tuner never saw: earlier onsets, more and longer
@@ -123,6 +126,11 @@ class TuneConfig:
         tightened by ``start_margin`` against the paper's full-horizon tail on the same
         scenarios (docs/tuning.md section 9: the tuned torque tail comes from the start
         when lam_hat(0) is small).
+      stress_set, stress_success: the stress check: every minibatch brings ``stress_set``
+        more scenarios of :data:`tuning.robustness.STRESS` (deep faults under large, fast
+        references; seeds of their own; 0: none), counted for success only: their success
+        rate (training tolerance) must reach ``stress_success``. The finalists are re-scored
+        on as many per validation minibatch.
     """
 
     method: str = "cmaes"
@@ -159,6 +167,8 @@ class TuneConfig:
     start_set: int = 0
     start_horizon: float = 0.5
     start_margin: float = 0.05
+    stress_set: int = 0
+    stress_success: float = 0.8
     grad_estimator: str = "tanh"
     directions: int = 8
     smooth_sigma: float = 0.1
@@ -220,6 +230,10 @@ class TuneConfig:
         if isinstance(self.start_margin, bool) or not isinstance(self.start_margin, (int, float)) \
                 or not 0 <= self.start_margin < 1:
             raise ValueError(f"start_margin = {self.start_margin!r} is invalid: must be in [0, 1)")
+        _int("stress_set", self.stress_set, 0)
+        if isinstance(self.stress_success, bool) or not isinstance(self.stress_success, (int, float)) \
+                or not 0 < self.stress_success <= 1:
+            raise ValueError(f"stress_success = {self.stress_success!r} is invalid: must be in (0, 1]")
         if self.select_set % self.minibatch:
             raise ValueError(f"select_set = {self.select_set} is invalid: must be a multiple of "
                              f"minibatch ({self.minibatch})")
@@ -273,6 +287,9 @@ class TuneConfig:
         for i, m in enumerate(FAMILY):
             out[f"training mixture ({m.name})"] = s + MIXTURE_SEED_OFFSET + 101 * i
             out[f"validation mixture ({m.name})"] = s + SELECT_SEED_OFFSET + 101 * (i + 1)
+        if self.stress_set:
+            out["stress set"] = s + STRESS_SEED_OFFSET
+            out["validation stress set"] = s + STRESS_SEED_OFFSET + 1
         if self.start_set:
             out["start set"] = s + START_SEED_OFFSET
             i = [m.name for m in FAMILY].index("initial")
@@ -334,4 +351,4 @@ def quick_config(**over) -> TuneConfig:
 
 __all__ = ["TuneConfig", "quick_config", "TRAIN_DIST", "LAM_HAT0_RANGE", "V0_MAX",
            "HOLDOUT_SEED_OFFSET", "DELTA_SEED_OFFSET", "MIXTURE_SEED_OFFSET",
-           "SELECT_SEED_OFFSET", "START_SEED_OFFSET", "MAX_BUDGET"]
+           "SELECT_SEED_OFFSET", "START_SEED_OFFSET", "STRESS_SEED_OFFSET", "MAX_BUDGET"]

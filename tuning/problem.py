@@ -152,6 +152,9 @@ def violation(rat: dict, goals: Goals) -> float:
     """Sum of the relative constraint violations (0 when feasible; inf if non-finite)."""
     lim = goals.limits()
     v = max(0.0, goals.success - rat["success"]) / max(1.0 - goals.success, 1e-3)
+    if "stress_success" in rat:  # the tuner's stress set (tuning.search.Context.extras)
+        req = rat["stress_limit"]
+        v += max(0.0, req - rat["stress_success"]) / max(1.0 - req, 1e-3)
     for k in ("tau", "chattering", "lam"):
         if not math.isfinite(rat[k]):
             return math.inf

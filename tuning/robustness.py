@@ -112,6 +112,13 @@ FAMILY = (
            "dqd0_max": 0.1}, 910005),
 )
 NAMES = tuple(s.name for s in FAMILY)
+#: the tuner's stress set (``TuneConfig.stress_set``; training only, never a check): deep
+#: faults under large, fast references, where the success rate of tuned gains breaks first
+#: (docs/tuning.md section 9); its seeds come from the tuning run's own
+STRESS = Shift("stress", "residual gain 0.1-0.2 (70 % of the scenarios on both joints) under "
+               "references of 1.0-1.3 rad at 0.33-0.4 pi rad/s",
+               {"amp_min": 1.0, "amp_max": 1.3, "omega_min": 0.33 * _PI, "omega_max": 0.4 * _PI,
+                "p_fail": [0.0, 0.3, 0.7], "lam_max": 0.2}, 0)
 SEEDS = {s.name: s.seed for s in FAMILY}
 
 

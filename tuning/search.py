@@ -66,7 +66,8 @@ class Context:
                  *, minibatch: int, population: int, devices=None, log=None,
                  objective: str = "mean", group_min: int = 16, select=None,
                  components=None, select_components=None, member_margin=None,
-                 start=None, start_components=None, start_settings=None, start_margin=0.05):
+                 start=None, start_components=None, start_settings=None, start_margin=0.05,
+                 stress=None, select_stress=None, stress_success=0.8):
         n = len(train)
         if minibatch < 1 or n % minibatch:
             raise ValueError(f"minibatch = {minibatch!r} is invalid: must divide the training "
@@ -112,6 +113,13 @@ class Context:
                             (np.zeros(len(select), int) if select_components is None
                              else np.asarray(select_components, int)))
         self._init_start(start, start_components, start_settings, start_margin)
+        # the stress set (TuneConfig.stress_set): deep faults under fast references, counted
+        # for success only, one part per minibatch (and all of the validation one at the end)
+        self.stress_success = float(stress_success)
+        self.stress_parts = None if stress is None else [
+            stress.take(np.arange(i, i + len(stress) // len(self.parts)))
+            for i in range(0, len(stress), len(stress) // len(self.parts))]
+        self.select_stress = stress if select_stress is None else select_stress
 
     # -- the start transient (TuneConfig.start_set) -----------------------------------------
     def _init_start(self, start, components, settings, margin):
@@ -157,12 +165,40 @@ class Context:
                          for c, ref in self.start_ref.items()) * self.start_scale
         return out
 
-    @staticmethod
-    def with_start(rat: dict, start) -> dict:
-        """``rat`` with its torque ratio the larger of itself and the start ratio."""
-        if start is None:
+    def stress_rates(self, thetas, part=None):
+        """(P,) success rates (training tolerance) of ``thetas`` on the stress set's part
+        ``part`` (None: the whole validation stress set), or None without one."""
+        if self.stress_parts is None:
+            return None
+        batch = self.select_stress if part is None else self.stress_parts[part]
+        thetas = np.atleast_2d(np.asarray(thetas, float))
+        terms = population_metrics(thetas, batch, self.delta, self.settings, devices=self.devices)
+        self.spent += thetas.shape[0] * len(batch)
+        return np.array([self.stats(t)["success"] for t in terms])
+
+    def extras(self, thetas, part=None) -> list:
+        """Per candidate, what the start-transient and stress checks add to its ratios
+        (``[{}...]`` without them): ``start_tau`` and ``stress_success``."""
+        thetas = np.atleast_2d(thetas)
+        out = [{} for _ in range(thetas.shape[0])]
+        for key, val in (("start_tau", self.start_ratios(thetas)),
+                         ("stress_success", self.stress_rates(thetas, part))):
+            if val is not None:
+                for d, v in zip(out, val):
+                    d[key] = float(v)
+        return out
+
+    def with_extra(self, rat: dict, extra) -> dict:
+        """``rat`` with the checks of :meth:`extras`: the torque ratio the larger of itself
+        and the start ratio; the stress set's success rate, held to ``stress_success``."""
+        if not extra:
             return rat
-        return dict(rat, tau=max(rat["tau"], float(start)), start_tau=float(start))
+        rat = dict(rat, **extra)
+        if "start_tau" in extra:
+            rat["tau"] = max(rat["tau"], extra["start_tau"])
+        if "stress_success" in extra:
+            rat["stress_limit"] = self.stress_success
+        return rat
 
     def _eval(self, thetas, batch) -> np.ndarray:
         thetas = np.atleast_2d(np.asarray(thetas, float))
@@ -208,12 +244,12 @@ class Context:
                 rat[k] = max(rat[k], rc[k] * (scale.get(k, 1.0) if c > 0 else 1.0))
         return rat
 
-    def score(self, terms, part: int, start=None) -> tuple[dict, tuple]:
-        """Ratios and rank key of one candidate's terms on minibatch ``part``; ``start``:
-        its :meth:`start_ratios` value, if any."""
+    def score(self, terms, part: int, extra=None) -> tuple[dict, tuple]:
+        """Ratios and rank key of one candidate's terms on minibatch ``part``; ``extra``:
+        its :meth:`extras` entry, if any."""
         rat = ratios(self.stats(terms), self.ref[part])
         rat = self.component_ratios(rat, terms, self.ref_terms[part], self.comp[part])
-        rat = self.with_start(rat, start)
+        rat = self.with_extra(rat, extra)
         rat["objective"] = objective_value(self.objective, terms, self.ref_terms[part],
                                            self.masks[part], rat["itae"], self.group_min)
         return rat, rank_key(rat, self.goals)
@@ -224,13 +260,13 @@ class Context:
         thetas = np.atleast_2d(thetas)
         per = [self._eval(thetas, b) for b in self.select_parts]
         self.spent += thetas.shape[0] * self.minibatch * len(self.select_parts)
-        start = self.start_ratios(thetas)
+        extra = self.extras(thetas)
         out = []
         for i in range(thetas.shape[0]):
             terms = np.concatenate([per[k][i] for k in range(len(self.select_parts))])
             rat = ratios(self.stats(terms), self.select_ref)
             rat = self.component_ratios(rat, terms, self.select_ref_terms, self.select_comp)
-            rat = self.with_start(rat, None if start is None else start[i])
+            rat = self.with_extra(rat, extra[i])
             rat["objective"] = objective_value(self.objective, terms, self.select_ref_terms,
                                                self.select_masks, rat["itae"], self.group_min)
             out.append((rat, rank_key(rat, self.goals)))
@@ -333,9 +369,8 @@ class CMAES:
         zs = np.stack([self.opt.ask() for _ in range(self.opt.population_size)])
         xs = np.stack([self.full(z) for z in zs])
         terms = ctx.values(xs, part)
-        start = ctx.start_ratios(xs)
-        scored = [ctx.score(t, part, None if start is None else start[i])
-                  for i, t in enumerate(terms)]
+        extra = ctx.extras(xs, part)
+        scored = [ctx.score(t, part, extra[i]) for i, t in enumerate(terms)]
         viol = [violation(r, ctx.goals) for r, _ in scored]
         if self.eps0 is None:  # the first generation sets the starting tolerance
             finite = [v for v in viol if math.isfinite(v)]
@@ -380,11 +415,11 @@ class RandomSearch:
         part = self.gen % len(ctx.parts)
         xs = self.theta0 + self.sigma * self.rng.standard_normal((self.population, N_THETA))
         terms = ctx.values(xs, part)
-        start = ctx.start_ratios(xs)
+        extra = ctx.extras(xs, part)
         self.gen += 1
         out = []
         for i, (x, t) in enumerate(zip(xs, terms)):
-            rat, key = ctx.score(t, part, None if start is None else start[i])
+            rat, key = ctx.score(t, part, extra[i])
             out.append(Candidate(x, rat, key, ctx.spent, self.name, part))
         return out
 
@@ -498,8 +533,7 @@ class GradientAL:
             jac = np.zeros((len(val), len(TERMS), N_THETA))
         else:
             val, jac = ctx.grads(self.theta, part)
-        start = ctx.start_ratios(self.theta[None])
-        rat, key = ctx.score(val, part, None if start is None else start[0])
+        rat, key = ctx.score(val, part, ctx.extras(self.theta[None], part)[0])
         cand = Candidate(self.theta.copy(), rat, key, ctx.spent, self.name, part)
         parts = batch_gradients(val, jac, ctx.ref[part], ctx.goals)
         if parts and self.estimator != "tanh":

@@ -19,7 +19,7 @@ import spacejax as sj
 from spacejax.io import atomic_write
 
 from . import search
-from .config import DELTA_SEED_OFFSET, TuneConfig
+from .config import DELTA_SEED_OFFSET, STRESS_SEED_OFFSET, TuneConfig
 from .engine import RolloutSettings
 from .params import check_delta, from_gains
 
@@ -52,6 +52,21 @@ def training_set(config: TuneConfig, kind: str = "train"):
     sc, comp = mixture(c.distribution(), seeds, n, c.minibatch, c.mixture,
                        base=base_fields(c), t_final=float(c.t_final))
     return sc, constraint_groups(c, comp)
+
+
+def stress_set(config: TuneConfig, kind: str = "train"):
+    """The stress scenarios (:data:`tuning.robustness.STRESS`): ``stress_set`` per
+    minibatch of the training set (``kind="train"``) or of the validation mixture
+    (``"select"``; None without one: the finalists then meet the training stress set)."""
+    from .robustness import STRESS, base_fields
+
+    c = config
+    n = c.train_set if kind == "train" else c.select_set
+    if not c.stress_set or not n:
+        return None
+    return STRESS.sample(c.stress_set * (n // c.minibatch), base=base_fields(c),
+                         t_final=float(c.t_final),
+                         seed=c.seed + STRESS_SEED_OFFSET + (kind != "train"))
 
 
 def start_set(config: TuneConfig):
@@ -152,6 +167,7 @@ class Tuner:
                  + (f"; validation mixture of {c.select_set}" if select is not None else "")
                  + (f"; start-transient set of {c.start_set} ({c.start_horizon:g} s)"
                     if start is not None else "")
+                 + (f"; {c.stress_set} stress scenarios per minibatch" if c.stress_set else "")
                  + "; reference (paper gains) ...")
         self.ctx = search.Context(train, delta, init.theta, self.settings(), c.goals_(),
                                   minibatch=c.minibatch, population=c.population,
@@ -160,7 +176,9 @@ class Tuner:
                                   select_components=sel_comp, member_margin=c.member_margin,
                                   start=start, start_components=start_comp,
                                   start_settings=self.start_settings(),
-                                  start_margin=c.start_margin)
+                                  start_margin=c.start_margin, stress=stress_set(c),
+                                  select_stress=stress_set(c, "select"),
+                                  stress_success=c.stress_success)
         self.method = self._make_method(init.theta)
         self.timing["setup_s"] = time.perf_counter() - t0
 
