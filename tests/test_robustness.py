@@ -284,8 +284,8 @@ def test_start_transient_check_bounds_the_full_horizon_torque_and_counts_its_cos
     """The start-transient check (TuneConfig.start_set) runs its scenarios over the first
     start_horizon seconds: a candidate's max|tau| there is a lower bound of its full-horizon
     one, scenario by scenario; its cost is counted as that share of a full rollout; the
-    paper's own start ratio is at most 1 (before the margin's rescaling); and a candidate's
-    torque ratio becomes the larger of the minibatch's and the start's."""
+    paper's own start ratio is at most 1; and a candidate's torque ratio becomes the larger
+    of the minibatch's and the start's (rescaled to the start margin)."""
     from tuning.config import quick_config
     from tuning.engine import population_metrics
     from tuning.tuner import Tuner
@@ -304,7 +304,7 @@ def test_start_transient_check_bounds_the_full_horizon_torque_and_counts_its_cos
     s0 = ctx.spent
     r = ctx.start_ratios(thetas)
     assert ctx.spent - s0 == pytest.approx(2 * 16 * 1.0 / c.t_final)
-    assert r[0] <= ctx.start_scale * (1 + 1e-12)
+    assert r[0] <= 1 + 1e-12
     short = population_metrics(thetas, ctx.start, ctx.delta, ctx.start_settings)
     full = population_metrics(thetas, ctx.start, ctx.delta, ctx.settings)
     it = I["max_tau"]
@@ -313,7 +313,7 @@ def test_start_transient_check_bounds_the_full_horizon_torque_and_counts_its_cos
     terms = ctx.values(thetas, 0, count=False)
     rat, _ = ctx.score(terms[1], 0)
     with_start, _ = ctx.score(terms[1], 0, {"start_tau": r[1]})
-    assert with_start["tau"] == pytest.approx(max(rat["tau"], r[1]))
+    assert with_start["tau"] == pytest.approx(max(rat["tau"], r[1] * ctx.start_scale))
     assert with_start["start_tau"] == pytest.approx(r[1])
     assert ctx.score(terms[1], 0, None)[0] == rat
 
@@ -381,3 +381,30 @@ def test_stress_settings_are_checked(over, words):
     with pytest.raises(ValueError) as e:
         quick_config(delta=[0.05, 0.08], **over)
     assert words in str(e.value)
+
+
+def test_goals_selection_rule_prefers_itae_among_finalists_within_half_the_margins():
+    """With no finalist feasible at the training margins, "margins" takes the least
+    violation (here the worst ITAE), "goals" the best objective among those within half
+    the margins; a finalist feasible at the full margins wins under both rules."""
+    from tuning import search
+    from tuning.problem import Goals, rank_key
+
+    g = Goals(margin=0.15, chattering_margin=0.05, lam_margin=0.1)  # tau limit 1.02
+    base = {"success": 0.998, "chattering": 1.0, "lam": 1.0}
+    a = dict(base, itae=0.13, tau=1.03, objective=0.13)   # least violation
+    b = dict(base, itae=0.09, tau=1.07, objective=0.09)   # within half the margin (1.11)
+    c = dict(base, itae=0.05, tau=1.16, objective=0.05)   # beyond it
+    pick = lambda rule, rs: min(range(len(rs)), key=lambda i: search.selection_key(
+        rs[i], rank_key(rs[i], g), g, rule))
+    assert pick("margins", [a, b, c]) == 0
+    assert pick("goals", [a, b, c]) == 1
+    ok = dict(base, itae=0.2, tau=1.0, objective=0.2)
+    assert pick("margins", [a, b, c, ok]) == 3 and pick("goals", [a, b, c, ok]) == 3
+    # the start check counts at the same tightened limit, unscaled
+    assert search.goal_violation(dict(b, start_tau=1.15, tau_main=1.07), g) > 0
+    assert search.goal_violation(dict(b, start_tau=1.05, tau_main=1.07), g) == 0
+    from tuning.config import quick_config
+
+    with pytest.raises(ValueError, match="select_rule = 'best' is invalid: must be one of margins, goals"):
+        quick_config(select_rule="best")

@@ -37,7 +37,7 @@ _CONFIG_FLAGS = ("method", "budget", "population", "minibatch", "train_set", "si
                  "delta_scenarios", "v0_max", "objective", "group_min", "mixture", "select_set",
                  "member_margin", "components", "grad_estimator", "directions", "smooth_sigma",
                  "robustness", "start_set", "start_horizon", "start_margin",
-                 "stress_set", "stress_success")
+                 "stress_set", "stress_success", "select_rule")
 
 
 def parser():
@@ -100,6 +100,7 @@ def parser():
     from .search import OBJECTIVES
 
     from .config import COMPONENTS
+    from .search import SELECT_RULES
 
     r = p.add_argument_group("robustness (tuning.robustness; docs/tuning.md)")
     for flag, kind, text in [
@@ -125,6 +126,9 @@ def parser():
              f"minibatch, counted for success only (default {d.stress_set}; 0: none)"),
             ("--stress-success", float, f"success rate the stress scenarios must reach "
              f"(default {d.stress_success:g})"),
+            ("--select-rule", SELECT_RULES, f"how the finalists are chosen: feasible at the "
+             f"training margins, then least violation; or then feasible at the goals by "
+             f"objective (default {d.select_rule})"),
             ("--robustness", int, f"scenarios per shifted distribution in the report (default "
              f"{d.robustness}; >= 1)")]:
         if isinstance(kind, tuple):

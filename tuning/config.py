@@ -131,6 +131,9 @@ class TuneConfig:
         references; seeds of their own; 0: none), counted for success only: their success
         rate (training tolerance) must reach ``stress_success``. The finalists are re-scored
         on as many per validation minibatch.
+      select_rule: how the finalists are chosen (``tuning.search.SELECT_RULES``): "margins"
+        (feasible at the training limits first, then the least violation) or "goals" (then
+        the finalists feasible at the goals themselves, by objective, before the rest).
     """
 
     method: str = "cmaes"
@@ -169,6 +172,7 @@ class TuneConfig:
     start_margin: float = 0.05
     stress_set: int = 0
     stress_success: float = 0.8
+    select_rule: str = "margins"
     grad_estimator: str = "tanh"
     directions: int = 8
     smooth_sigma: float = 0.1
@@ -230,6 +234,11 @@ class TuneConfig:
         if isinstance(self.start_margin, bool) or not isinstance(self.start_margin, (int, float)) \
                 or not 0 <= self.start_margin < 1:
             raise ValueError(f"start_margin = {self.start_margin!r} is invalid: must be in [0, 1)")
+        from .search import SELECT_RULES
+
+        if self.select_rule not in SELECT_RULES:
+            raise ValueError(f"select_rule = {self.select_rule!r} is invalid: must be one of "
+                             f"{', '.join(SELECT_RULES)}")
         _int("stress_set", self.stress_set, 0)
         if isinstance(self.stress_success, bool) or not isinstance(self.stress_success, (int, float)) \
                 or not 0 < self.stress_success <= 1:

@@ -67,7 +67,7 @@ class Context:
                  objective: str = "mean", group_min: int = 16, select=None,
                  components=None, select_components=None, member_margin=None,
                  start=None, start_components=None, start_settings=None, start_margin=0.05,
-                 stress=None, select_stress=None, stress_success=0.8):
+                 stress=None, select_stress=None, stress_success=0.8, select_rule="margins"):
         n = len(train)
         if minibatch < 1 or n % minibatch:
             raise ValueError(f"minibatch = {minibatch!r} is invalid: must divide the training "
@@ -79,6 +79,10 @@ class Context:
         self.theta0 = np.asarray(theta0, float)
         self.minibatch, self.population, self.devices = minibatch, population, devices
         self.objective, self.group_min = objective, int(group_min)
+        if select_rule not in SELECT_RULES:
+            raise ValueError(f"select_rule = {select_rule!r} is invalid: must be one of "
+                             f"{', '.join(SELECT_RULES)}")
+        self.select_rule = select_rule
         self.parts = [train.take(np.arange(i, i + minibatch)) for i in range(0, n, minibatch)]
         # mixture components (0: the training distribution, 1..: shifted members): the ratio
         # constraints hold on every component, not only on the pooled batch
@@ -149,8 +153,8 @@ class Context:
 
     def start_ratios(self, thetas):
         """(P,) largest start-transient torque-tail ratio over the start set's components
-        (candidate's start tail / the paper's full-horizon tail, scaled to the torque
-        limit), or None without a start set."""
+        (candidate's start tail / the paper's full-horizon tail), or None without a start
+        set."""
         if self.start is None:
             return None
         thetas = np.atleast_2d(np.asarray(thetas, float))
@@ -162,7 +166,7 @@ class Context:
         for i, t in enumerate(terms):
             tau = np.where(np.isfinite(t[:, itau]), t[:, itau], np.inf)
             out[i] = max(tail_mean(tau[self.start_comp == c], share) / ref
-                         for c, ref in self.start_ref.items()) * self.start_scale
+                         for c, ref in self.start_ref.items())
         return out
 
     def stress_rates(self, thetas, part=None):
@@ -194,8 +198,9 @@ class Context:
         if not extra:
             return rat
         rat = dict(rat, **extra)
-        if "start_tau" in extra:
-            rat["tau"] = max(rat["tau"], extra["start_tau"])
+        if "start_tau" in extra:  # held to goals.tau (1 - start_margin)
+            rat["tau_main"] = rat["tau"]
+            rat["tau"] = max(rat["tau"], extra["start_tau"] * self.start_scale)
         if "stress_success" in extra:
             rat["stress_limit"] = self.stress_success
         return rat
@@ -666,10 +671,42 @@ def _record(c: Candidate) -> dict:
             "score": c.key[1], "ratios": c.ratios, "theta": [float(x) for x in c.theta]}
 
 
+#: how the finalists are chosen (TuneConfig.select_rule)
+SELECT_RULES = ("margins", "goals")
+
+
+def goal_violation(rat: dict, goals: Goals, share: float = 0.5) -> float:
+    """The violation of ``rat`` at the goals tightened by ``share`` of the training
+    margins (the start check held to the torque limit so tightened, the success rate as
+    counted in training)."""
+    m = goals.margins()
+    g0 = Goals(**{**goals.to_dict(), "tau_margin": share * m["tau"],
+                  "chattering_margin": share * m["chattering"], "lam_margin": share * m["lam"]})
+    r0 = dict(rat)
+    if "start_tau" in rat:
+        r0["tau"] = max(rat.get("tau_main", rat["tau"]), rat["start_tau"])
+    return violation(r0, g0)
+
+
+def selection_key(rat: dict, key: tuple, goals: Goals, rule: str = "margins") -> tuple:
+    """The order of the finalists. "margins": feasibility-first at the training limits
+    (``key``). "goals": the same, then the finalists feasible with half the training
+    margins (the validation set is unseen and larger than a minibatch) by their
+    objective, then the rest by violation: when no finalist holds the full margins on the
+    validation set, the least violation alone picks by the last digits of a tail ratio and
+    can take the worst ITAE of them (measured, docs/tuning.md section 9)."""
+    if rule == "margins" or key[0] == 0:
+        return (0,) + tuple(key) if rule == "goals" else tuple(key)
+    if goal_violation(rat, goals) == 0:
+        f = rat.get("objective", rat["itae"])
+        return (1, 0, f if math.isfinite(f) else math.inf)
+    return (2,) + tuple(key)
+
+
 def select(ctx: Context, candidates: list, extra, n_final: int) -> tuple:
     """Re-score the best ``n_final`` distinct candidates (by their minibatch rank) and the
     method's own ``extra`` points (e.g. CMA-ES means) on the whole training set; (theta,
-    ratios, key, finalists) of the best by the feasibility-first order."""
+    ratios, key, finalists) of the best by :func:`selection_key` (``ctx.select_rule``)."""
     ranked = sorted(candidates, key=lambda c: c.key)
     picks, seen = [], set()
     for c in ranked:
@@ -684,7 +721,9 @@ def select(ctx: Context, candidates: list, extra, n_final: int) -> tuple:
     final = []
     for lo in range(0, len(thetas), ctx.population):
         final += ctx.rescore(thetas[lo:lo + ctx.population])
-    best = min(range(len(thetas)), key=lambda i: final[i][1])
+    rule = getattr(ctx, "select_rule", "margins")
+    best = min(range(len(thetas)),
+               key=lambda i: selection_key(final[i][0], final[i][1], ctx.goals, rule))
     finalists = [{"theta": [float(x) for x in thetas[i]], "ratios": final[i][0],
                   "feasible": final[i][1][0] == 0, "score": final[i][1][1],
                   "source": "candidate" if i < len(thetas) - len(extra) else "method"}
@@ -725,4 +764,4 @@ def run(method, ctx: Context, budget: float, *, n_final: int | None = None,
 
 __all__ = ["GRAD_COST", "METHODS", "Context", "Candidate", "CMAES", "RandomSearch",
            "GradientAL", "Hybrid", "make_method", "batch_gradients", "select", "run",
-           "SearchResult"]
+           "SearchResult", "SELECT_RULES", "selection_key", "goal_violation"]

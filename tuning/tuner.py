@@ -178,7 +178,7 @@ class Tuner:
                                   start_settings=self.start_settings(),
                                   start_margin=c.start_margin, stress=stress_set(c),
                                   select_stress=stress_set(c, "select"),
-                                  stress_success=c.stress_success)
+                                  stress_success=c.stress_success, select_rule=c.select_rule)
         self.method = self._make_method(init.theta)
         self.timing["setup_s"] = time.perf_counter() - t0
 
