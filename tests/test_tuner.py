@@ -412,17 +412,28 @@ def _checkpoint_spent(out) -> float:
         return -1.0
 
 
-#: measured once (session 8, whole suite): the resumed CMA-ES run's gains differed from the
-#: uninterrupted run's in the last 2-3 digits (rho2 3.962678912292381 vs ...2925885), a
-#: real reproducibility gap of a mid-step resume, not yet explained; kept visible as xfail
-_RESUME_GAP = pytest.mark.xfail(reason="resumed CMA-ES differs from the uninterrupted run "
-                                       "at ~1e-13 relative (open, see docs/tuning.md)",
-                                strict=False)
+def test_a_pickled_cmaes_state_resumes_bit_for_bit():
+    """A CMA-ES state pickled mid-search (as the checkpoint does) and loaded again goes on
+    exactly as the uninterrupted one: the cmaes package stores the covariance as its upper
+    triangle and mirrors it on loading, while in memory it is symmetric only to rounding
+    (before the fix the resumed mean differed by 6.5e-15 after 40 generations)."""
+    import pickle
+
+    def run(split=None):
+        ctx = ToyContext(A)
+        m = search.CMAES(np.zeros(N_THETA), sigma0=0.3, population=8, seed=0, budget=8 * 8 * 40)
+        for g in range(40):
+            if g == split:
+                m = pickle.loads(pickle.dumps(m))
+            m.step(ctx)
+        return m.center(), m.opt._C
+
+    (a, ca), (b, cb) = run(), run(split=17)
+    assert np.array_equal(a, b) and np.array_equal(ca, cb)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", [pytest.param(m, marks=_RESUME_GAP) if m == "cmaes" else m
-                                    for m in search.METHODS])
+@pytest.mark.parametrize("method", search.METHODS)
 def test_every_method_through_the_cli_run_ctrl_c_and_resume_to_the_same_result(
         tmp_path, method, compile_cache):
     import signal

@@ -359,15 +359,22 @@ class CMAES:
         by the luck of one minibatch than the best single candidates."""
         return [m for m in self.means[-k:]] + [self.center()]
 
-    # cmaes drops its random state when pickled (and draws a fresh one when loaded): keep
-    # it, so that a resumed run asks for the same candidates as an uninterrupted one
+    # cmaes drops its random state when pickled (and draws a fresh one when loaded), and
+    # stores the covariance as its upper triangle, mirrored on loading, while the matrix in
+    # memory is symmetric only to rounding (the lower triangle differed in its last bits, and
+    # the resumed run's gains in their last 2-3 digits): keep both exactly, so that a resumed
+    # run asks for the same candidates as an uninterrupted one
     def __getstate__(self):
-        return {**self.__dict__, "_rng_state": self.opt._rng.get_state()}
+        return {**self.__dict__, "_rng_state": self.opt._rng.get_state(),
+                "_C_exact": np.array(self.opt._C, copy=True)}
 
     def __setstate__(self, state):
         rng = state.pop("_rng_state")
+        c_exact = state.pop("_C_exact", None)
         self.__dict__.update(state)
         self.opt._rng.set_state(rng)
+        if c_exact is not None:
+            self.opt._C = c_exact
 
     def step(self, ctx: Context) -> list[Candidate]:
         part = self.gen % len(ctx.parts)
