@@ -31,6 +31,8 @@ COMMANDS = (
      "CSV against Parquet for a sweep's per-scenario table: size, write and load times"),
     ("python -m benchmarks.reliability_validation --brute DIR", "benchmarks.reliability_validation",
      "rare-failure probability estimators against a brute-force Monte-Carlo sweep"),
+    ("python -m benchmarks.derivative_cost --out FILE", "benchmarks.derivative_cost",
+     "cost of one gradient per estimator (tanh, smoothing, reverse): compile, run, memory"),
 )
 
 DOCS = (
