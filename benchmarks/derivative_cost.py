@@ -54,9 +54,12 @@ import shutil
 import statistics
 import subprocess
 import sys
+
 import tempfile
 import time
 from pathlib import Path
+
+from ._worker import _status_kb  # /proc/self/status fields, as the benchmark workers read them
 
 PROG = "python -m benchmarks.derivative_cost"
 ESTIMATORS = ("value", "tanh", "smooth", "mixed", "reverse", "reverse-checkpoint")
@@ -70,17 +73,6 @@ _CACHE_ENV = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIM
 # --------------------------------------------------------------------------------------
 # worker: one estimator, one process
 # --------------------------------------------------------------------------------------
-
-def _status_kb(field):
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith(field + ":"):
-                    return int(line.split()[1])
-    except OSError:
-        pass
-    return None
-
 
 class _Events:
     """jax.monitoring compile durations and persistent-cache events while the worker runs."""
