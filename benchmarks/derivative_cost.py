@@ -54,7 +54,6 @@ import shutil
 import statistics
 import subprocess
 import sys
-
 import tempfile
 import time
 from pathlib import Path
