@@ -45,11 +45,9 @@ number of steps, a non-empty --compile-cache folder, ...) gets one line and exit
 
 from __future__ import annotations
 
-import datetime as _dt
 import json
 import math
 import os
-import platform
 import shutil
 import statistics
 import subprocess
@@ -57,6 +55,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from spacejax.cli.common import command
 
 from ._worker import _status_kb  # /proc/self/status fields, as the benchmark workers read them
 
@@ -251,37 +251,11 @@ def _load():
 
 
 def environment() -> dict:
-    import numpy as np
+    """benchmarks.run's record of the machine and versions (no dtypes), plus the niceness."""
+    from .run import environment as machine
 
-    info = {"date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
-            "python": platform.python_version(), "machine": platform.machine(),
-            "cpu_count": os.cpu_count(), "numpy": np.__version__}
-    try:
-        info["cpus_usable"] = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover
-        info["cpus_usable"] = os.cpu_count()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            names = [ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")]
-        info["cpu_model"] = names[0] if names else platform.processor()
-    except OSError:
-        info["cpu_model"] = platform.processor()
-    try:
-        import jax
-        import jaxlib
-
-        info["jax"], info["jaxlib"] = jax.__version__, getattr(jaxlib, "__version__", "?")
-    except ImportError as e:  # pragma: no cover
-        info["jax"] = f"unavailable: {e}"
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=str(ROOT),
-                             capture_output=True, text=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=str(ROOT), capture_output=True, text=True,
-                               timeout=10).stdout.strip()
-        info["git"] = (rev + ("+uncommitted changes" if dirty else "")) if rev else None
-    except (OSError, subprocess.SubprocessError):
-        info["git"] = None
+    info = machine(dtypes=())
+    del info["dtypes"], info["load_avg_start"]  # the run records its own load at the start
     info["niceness"] = os.nice(0)
     return info
 
@@ -482,21 +456,13 @@ def _validate(a) -> list:
     return names
 
 
-def main(argv=None) -> int:
-    from spacejax.cli.common import error_line
-
-    try:
-        a = parser().parse_args(argv)
-        if a.worker is not None:
-            res = worker(json.loads(a.worker))
-            print(MARK + json.dumps(res), flush=True)
-            return 0
-        names = _validate(a)
-    except ValueError as e:
-        print(error_line(PROG, e), file=sys.stderr)
-        return 2
-    except SystemExit as e:
-        return int(e.code or 0)
+def _run(argv) -> int:
+    a = parser().parse_args(argv)
+    if a.worker is not None:
+        res = worker(json.loads(a.worker))
+        print(MARK + json.dumps(res), flush=True)
+        return 0
+    names = _validate(a)
     tmp = None
     if a.compile_cache is None:
         tmp = root = tempfile.mkdtemp(prefix="derivative-cost-cache-")
@@ -550,6 +516,8 @@ def main(argv=None) -> int:
         return 1
     return 0
 
+
+main = command(PROG, _run)
 
 if __name__ == "__main__":
     sys.exit(main())

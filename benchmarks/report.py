@@ -232,7 +232,9 @@ def _g(x, nd=3):
     return str(x)
 
 
-def _table(header, rows):
+def markdown_table(header, rows) -> list:
+    """A Markdown table's lines: ``header`` (names) and ``rows`` (strings kept as they are,
+    numbers to 3 significant digits)."""
     out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     for r in rows:
         out.append("| " + " | ".join(_g(v) if not isinstance(v, str) else v for v in r) + " |")
@@ -300,7 +302,7 @@ def _render_throughput(res, tp) -> list:
                      f"{r['t_final']:g} s / {r['n_steps']}", r.get("compile_s"), r.get("median_s"),
                      f"{r['steps_per_s']:.3g}" if "steps_per_s" in r else "-",
                      r.get("engine", "-"), state])
-    L += _table(["controller", "dtype", "devices", "batch", "horizon / steps", "compile [s]",
+    L += markdown_table(["controller", "dtype", "devices", "batch", "horizon / steps", "compile [s]",
                  "median [s]", "scenario-steps/s", "engine", "note"], rows) + [""]
     ft = fma_table(res)
     if ft:
@@ -311,7 +313,7 @@ def _render_throughput(res, tp) -> list:
               "(`--xla_cpu_max_isa=AVX`, `--fma-free`, the default before issue 15) and the "
               "native C references (`benchmarks/native.py`, one thread per device: the scalar "
               "port, and the batch kernel with SIMD lanes and polynomial trig), same run:", ""]
-        L += _table(["controller", "dtype", "devices", "batch", "FMA-free steps/s",
+        L += markdown_table(["controller", "dtype", "devices", "batch", "FMA-free steps/s",
                      "FMA 256-bit steps/s", "default steps/s", "default / FMA-free",
                      "native scalar steps/s", "default / native scalar",
                      "native batch steps/s", "default / native batch"],
@@ -325,7 +327,7 @@ def _render_throughput(res, tp) -> list:
     if xs:
         L += ["spacejax's XLA setting (one compiled function per rollout loop, see "
               "`spacejax/xla.py`) against XLA's default (`SPACEJAX_XLA_DEFAULTS=1`), same run:", ""]
-        L += _table(["controller", "dtype", "devices", "batch", "XLA default steps/s",
+        L += markdown_table(["controller", "dtype", "devices", "batch", "XLA default steps/s",
                      "spacejax steps/s", "speed-up", "compile [s] default / spacejax"],
                     [[x["controller"], x["dtype"], x["devices"], x["batch"],
                       f"{x['xla_default_steps_per_s']:.3g}", f"{x['spacejax_steps_per_s']:.3g}",
@@ -362,7 +364,7 @@ def _baseline_rows(res, bl) -> list:
                          v["wall_s"], f"{v['equiv_steps'] / v['wall_s']:.3g}" if v["wall_s"] > 0 else "-",
                          f"nfev {v['nfev']}" + (", capped" if v["capped"] else "")
                          + ("" if v["success"] or v["capped"] else f", {v['message']}")])
-    return _table(["controller", "implementation", "batch", "horizon", "wall [s]",
+    return markdown_table(["controller", "implementation", "batch", "horizon", "wall [s]",
                    "scenario-steps/s (1 ms steps)", "note"], rows) + [""]
 
 
@@ -370,7 +372,7 @@ def _render_speedups(sp) -> list:
     if not sp:
         return []
     L = ["Speed-up of spacejax (float64) over each baseline:", ""]
-    L += _table(["controller", "baseline", "baseline batch", "baseline steps/s", "spacejax batch",
+    L += markdown_table(["controller", "baseline", "baseline batch", "baseline steps/s", "spacejax batch",
                  "devices", "spacejax steps/s", "speed-up"],
                 [[s["controller"], s["baseline"], s["batch"], f"{s['baseline_steps_per_s']:.3g}",
                   s["spacejax_batch"], s["devices"], f"{s['spacejax_steps_per_s']:.3g}",
@@ -390,7 +392,7 @@ def _render_agreement(bl) -> list:
     if not rows:
         return []
     L = ["Agreement with spacejax (max relative difference over scenarios and joints):", ""]
-    L += _table(["controller", "baseline", "scenarios", "horizon", "rms_error", "itae_post",
+    L += markdown_table(["controller", "baseline", "scenarios", "horizon", "rms_error", "itae_post",
                  "chattering", "worst metric", "max_momentum abs diff", "status equal"], rows) + [""]
     return L
 
@@ -449,7 +451,7 @@ def _render_gradient(gr) -> list:
         L += [f"Loss: {'; '.join(desc)}. Fault onsets scaled into the horizon when it is "
               "shorter than 30 s. Peak RSS is the process high-water mark (VmHWM: JAX "
               "runtime, compilation and buffers); 'during runs' resets it after compiling.", ""]
-    L += _table(["mode", "batch", "horizon", "checkpoint", "compile [s]", "median [s]", "vs forward",
+    L += markdown_table(["mode", "batch", "horizon", "checkpoint", "compile [s]", "median [s]", "vs forward",
                  "RSS after compile [MiB]", "peak RSS [MiB]", "peak RSS during runs [MiB]", "note"],
                 [_gradient_row(g) for g in gr]) + [""]
     return L + _gradient_agreement(gr)
@@ -465,7 +467,7 @@ def _render_compile(cp) -> list:
         rows.append([r["entry"], r["compile_s"], r["first_call_s"], r["second_call_s"],
                      f"{r['n_compiles_first']} / {r['n_compiles_second']}",
                      ", ".join(r.get("recompiled", [])) or "-"])
-    L += _table(["entry point", "compile [s] (trace + lower + XLA)", "1st call [s]",
+    L += markdown_table(["entry point", "compile [s] (trace + lower + XLA)", "1st call [s]",
                  "2nd call, new values [s]", "XLA compilations 1st / 2nd", "recompiled"], rows)
     L += [f"(horizon {cp.get('t_final', '?')} s at dt {cp.get('dt', '?')} s)", ""]
     return L
@@ -490,7 +492,7 @@ def _render_tuning(tu) -> list:
     rows = _tuning_rows(r)
     if not rows:
         return L + ["```", json.dumps(tu.get("result"), indent=1)[:3000], "```", ""]
-    L += _table(["method", "held-out ITAE ratio, median", "min", "max", "runs meeting all goals",
+    L += markdown_table(["method", "held-out ITAE ratio, median", "min", "max", "runs meeting all goals",
                  "median search wall [s]"], rows)
     L += ["", f"(budget {r.get('budget')} rollouts per run, seeds {r.get('seeds')}, "
           f"{(r.get('holdout') or {}).get('n')} held-out scenarios; full result in the JSON file)", ""]
@@ -502,7 +504,7 @@ def _render_targets(res) -> list:
     d = res.get("derived", {})
     if d.get("targets"):
         L += ["## Targets (2-core CPU)", ""]
-        L += _table(["target", "measured", "result", "note"],
+        L += markdown_table(["target", "measured", "result", "note"],
                     [[t["target"], t["measured"], t["result"], t["note"]] for t in d["targets"]]) + [""]
     if res.get("errors"):
         L += ["## Errors", ""] + [f"- {e}" for e in res["errors"]] + [""]

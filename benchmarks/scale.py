@@ -19,6 +19,8 @@ import subprocess
 import sys
 import time
 
+from .report import markdown_table
+
 
 def run_one(n: int, out: str, t_final: float, dtype: str, extra: list) -> dict:
     cmd = [sys.executable, "-m", "spacejax.sweep", "--n", str(n), "--t-final", str(t_final),
@@ -67,13 +69,13 @@ def main(argv=None) -> int:
     doc = {"machine": f"{platform.machine()}, {os.cpu_count()} cores", "rows": rows}
     with open(os.path.join(a.out, "scale.json"), "w") as fh:
         json.dump(doc, fh, indent=1)
-    print("| N | T [s] | wall [s] | compile [s] | run [s] | write CSV+NPZ [s] | peak RSS [MB] | "
-          "scenario-steps/s | CSV [MB] | NPZ [MB] |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['n']} | {r['t_final']:g} | {r['wall_s']:.1f} | {r['compile_s']:.1f} | "
-              f"{r['run_s']:.1f} | {r['write_s']:.1f} | {r['peak_rss_mb']:.0f} | "
-              f"{r['scenario_steps_per_s']:.3g} | {r['csv_mb']:.0f} | {r['npz_mb']:.0f} |")
+    cols = ("N", "T [s]", "wall [s]", "compile [s]", "run [s]", "write CSV+NPZ [s]",
+            "peak RSS [MB]", "scenario-steps/s", "CSV [MB]", "NPZ [MB]")
+    print("\n".join(markdown_table(cols, [
+        (str(r["n"]), f"{r['t_final']:g}", f"{r['wall_s']:.1f}", f"{r['compile_s']:.1f}",
+         f"{r['run_s']:.1f}", f"{r['write_s']:.1f}", f"{r['peak_rss_mb']:.0f}",
+         f"{r['scenario_steps_per_s']:.3g}", f"{r['csv_mb']:.0f}", f"{r['npz_mb']:.0f}")
+        for r in rows])))
     return 0
 
 

@@ -70,13 +70,12 @@ def main(argv=None) -> int:
             os.remove(dst)
     with open(os.path.join(a.sweep_dir, "table_formats.json"), "w") as fh:
         json.dump(rows, fh, indent=2)
-    print("| format | rows | size [MB] | write [s] | peak RSS before / during write [MB] | "
-          "pandas load [s] | load peak RSS [MB] |")
-    print("|---|---|---|---|---|---|---|")
-    for x in rows:
-        print(f"| {x['format']} | {x['rows']} | {x['size_mb']:.0f} | {x['write_s']:.1f} | "
-              f"{x['rss_before_mb']:.0f} / {x['rss_peak_mb']:.0f} | {x['load_s']:.1f} | "
-              f"{x['load_rss_peak_mb']:.0f} |")
+    cols = ("format", "rows", "size [MB]", "write [s]", "peak RSS before / during write [MB]",
+            "pandas load [s]", "load peak RSS [MB]")
+    print("\n".join(markdown_table(cols, [
+        (x["format"], str(x["rows"]), f"{x['size_mb']:.0f}", f"{x['write_s']:.1f}",
+         f"{x['rss_before_mb']:.0f} / {x['rss_peak_mb']:.0f}", f"{x['load_s']:.1f}",
+         f"{x['load_rss_peak_mb']:.0f}") for x in rows])))
     return 0
 
 

@@ -202,6 +202,7 @@ def _cli(args):
     (["--gains", "BADJSON"], "BADJSON"),
     (["--gains", "NOTHETA"], "not a tuned-gains file"),
     (["--gains", "default", "--lam-bounds", "2,1"], "--lam-bounds"),
+    ([], "--gains FILE is required"),
 ])
 def test_robustness_cli_bad_input_gets_one_line_and_exit_2(tmp_path, capsys, args, words):
     (tmp_path / "BADJSON").write_text("{not json")
@@ -212,6 +213,12 @@ def test_robustness_cli_bad_input_gets_one_line_and_exit_2(tmp_path, capsys, arg
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("python -m tuning.robustness: error:"), err
     assert words in lines[0], lines[0]
+
+
+def test_robustness_list_needs_no_gains_file(capsys):
+    assert R.main(["--list"]) == 0
+    out = capsys.readouterr().out
+    assert all(f"`{name}`" in out for name in R.NAMES), out
 
 
 def test_robustness_command_line_refuses_an_unknown_name_in_one_line():

@@ -136,16 +136,19 @@ class TuneConfig:
         the finalists feasible at the goals themselves, by objective, before the rest).
     """
 
+    # the search
     method: str = "cmaes"
     budget: int = 64000
     population: int = 10
     minibatch: int = 128
     train_set: int = 512
     finalists: int = 5
+    # method settings
     sigma0: float = 0.5
     lr: float = 0.05
     mu: float = 10.0
     split: float = 0.6
+    # rollouts and seeds
     t_final: float = 30.0
     dt: float = 1e-3
     dtype: str = "float32"
@@ -155,24 +158,28 @@ class TuneConfig:
     goals: dict = dataclasses.field(default_factory=lambda: Goals(
         margin=MARGIN, chattering_margin=CHATTERING_MARGIN, lam_margin=LAM_MARGIN,
         success_margin=SUCCESS_MARGIN).to_dict())
+    # the training scenarios and the controller's bounds
     dist: dict = dataclasses.field(default_factory=lambda: dict(TRAIN_DIST))
     lam_hat0_range: tuple = LAM_HAT0_RANGE
     v0_max: float = V0_MAX
     delta: list | None = None
     delta_scenarios: int = 64
     lam_bounds: tuple = (0.1, 2.0)
+    # robustness (tuning.robustness)
     objective: str = "mean"
     group_min: int = 16
     mixture: float = 0.0
     select_set: int = 0
     member_margin: float | None = 0.0
     components: str = "members"
+    # the start-transient and stress checks
     start_set: int = 0
     start_horizon: float = 0.5
     start_margin: float = 0.05
     stress_set: int = 0
     stress_success: float = 0.8
     select_rule: str = "margins"
+    # gradient estimates
     grad_estimator: str = "tanh"
     directions: int = 8
     smooth_sigma: float = 0.1

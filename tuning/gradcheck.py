@@ -36,15 +36,13 @@ table and the verdict (exit 0 either way; exit 2 for bad input). docs/tuning.md 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
 import sys
 import time
 
 import numpy as np
 
-from spacejax.cli.common import check_out_file
+from spacejax.cli.common import check_out_file, command
 
 from .engine import TERMS, RolloutSettings, population_grads, population_metrics
 from .params import THETA_NAMES
@@ -455,26 +453,18 @@ def _steps(text) -> tuple:
     return hs
 
 
-def main(argv=None) -> int:
-    from spacejax.cli.common import error_line
+def _run(argv) -> int:
+    a = parser().parse_args(argv)
+    gs = GateSettings(estimator=a.estimator, n=a.n, draws=a.draws, steps=_steps(a.h),
+                      sigma=a.sigma, directions=a.directions, t_final=a.t_final, dt=a.dt,
+                      dtype=a.dtype).validate()
+    at = a.gains if a.gains is not None else a.at  # --gains: the earlier flag
+    from spacejax import xla
 
-    try:
-        a = parser().parse_args(argv)
-        gs = GateSettings(estimator=a.estimator, n=a.n, draws=a.draws, steps=_steps(a.h),
-                          sigma=a.sigma, directions=a.directions, t_final=a.t_final, dt=a.dt,
-                          dtype=a.dtype).validate()
-        at = a.gains if a.gains is not None else a.at  # --gains: the earlier flag
-        from spacejax import xla
-
-        if not xla.backends_started():  # before point() starts JAX: the tuner CLI's code
-            xla.configure(small_loops=True, reproducible=False)
-        theta, delta, label = point(at)
-        check_out_file(a.out)
-    except ValueError as e:
-        print(error_line(PROG, e), file=sys.stderr)
-        return 2
-    except SystemExit as e:
-        return int(e.code or 0)
+    if not xla.backends_started():  # before point() starts JAX: the tuner CLI's code
+        xla.configure(small_loops=True, reproducible=False)
+    theta, delta, label = point(at)
+    check_out_file(a.out)
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -495,6 +485,8 @@ def main(argv=None) -> int:
 
 __all__ = ["ESTIMATORS", "STATS", "GateSettings", "run_gate", "markdown", "batch_stats",
            "pathwise_grads", "objective", "objective_grad", "gradient_check", "point", "main"]
+
+main = command(PROG, _run)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -28,13 +28,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import sys
 import time
 
 import numpy as np
 
-from spacejax.cli.common import check_out_file
+from spacejax.cli.common import UsageError, check_out_file, command
 
 PROG = "python -m tuning.robustness"
 #: scenarios per shifted distribution in the standing check
@@ -263,8 +262,9 @@ def parser():
 
     p = Parser(prog=PROG, description="Score a gains file against the paper's gains on the "
                "named shifted scenario distributions (five ratios and goals per distribution).")
-    p.add_argument("--gains", required=True, metavar="FILE",
-                   help="a tuned_gains.json, or 'default' (the shipped gains)")
+    p.add_argument("--gains", default=None, metavar="FILE",
+                   help="a tuned_gains.json, or 'default' (the shipped gains); required "
+                   "unless --list")
     p.add_argument("--distributions", default=None, metavar="A,B",
                    help=f"names among {', '.join(NAMES)} (default: all)")
     p.add_argument("--robustness", "--n", dest="n", type=int, default=DEFAULT_N,
@@ -277,44 +277,39 @@ def parser():
     return p
 
 
-def main(argv=None) -> int:
-    from spacejax.cli.common import error_line
+def _run(argv) -> int:
+    a = parser().parse_args(argv)
+    if a.list:
+        print(describe())
+        return 0
+    if a.gains is None:
+        raise UsageError("--gains FILE is required (a tuned_gains.json or 'default'), "
+                         "unless --list")
+    check_size(a.n, "--robustness")
+    names = None if a.distributions is None else [x.strip() for x in a.distributions.split(",")]
+    family(names)
+    from .gainsfile import load_document
 
     try:
-        a = parser().parse_args(argv)
-        if a.list:
-            print(describe())
-            return 0
-        check_size(a.n, "--robustness")
-        names = None if a.distributions is None else [x.strip() for x in a.distributions.split(",")]
-        family(names)
-        from .gainsfile import load_document
-
+        doc = load_document(a.gains)
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"--gains {a.gains}: cannot read it as JSON "
+                         f"({' '.join(str(e).split())})") from None
+    theta, delta = _theta_of(doc, a.gains)
+    if a.lam_bounds is not None:
         try:
-            doc = load_document(a.gains)
-        except (OSError, json.JSONDecodeError) as e:
-            raise ValueError(f"--gains {a.gains}: cannot read it as JSON "
-                             f"({' '.join(str(e).split())})") from None
-        theta, delta = _theta_of(doc, a.gains)
-        if a.lam_bounds is not None:
-            try:
-                lb = tuple(float(x) for x in a.lam_bounds.split(","))
-            except ValueError:
-                lb = ()
-            if len(lb) != 2 or not all(math.isfinite(x) for x in lb) or not 0 < lb[0] < lb[1]:
-                raise ValueError(f"--lam-bounds {a.lam_bounds!r} is invalid: must be LO,HI "
-                                 f"with 0 < LO < HI")
-        else:
-            c = doc.get("controller", {})
-            lb = tuple(c.get("lam_bounds", (0.1, 2.0))) if isinstance(c, dict) else (0.1, 2.0)
-        cfg = doc.get("config", {}) if isinstance(doc.get("config"), dict) else {}
-        t_final, dt = float(cfg.get("t_final", 30.0)), float(cfg.get("dt", 1e-3))
-        check_out_file(a.out)
-    except ValueError as e:
-        print(error_line(PROG, e), file=sys.stderr)
-        return 2
-    except SystemExit as e:
-        return int(e.code or 0)
+            lb = tuple(float(x) for x in a.lam_bounds.split(","))
+        except ValueError:
+            lb = ()
+        if len(lb) != 2 or not all(math.isfinite(x) for x in lb) or not 0 < lb[0] < lb[1]:
+            raise ValueError(f"--lam-bounds {a.lam_bounds!r} is invalid: must be LO,HI "
+                             f"with 0 < LO < HI")
+    else:
+        c = doc.get("controller", {})
+        lb = tuple(c.get("lam_bounds", (0.1, 2.0))) if isinstance(c, dict) else (0.1, 2.0)
+    cfg = doc.get("config", {}) if isinstance(doc.get("config"), dict) else {}
+    t_final, dt = float(cfg.get("t_final", 30.0)), float(cfg.get("dt", 1e-3))
+    check_out_file(a.out)
     from spacejax import xla
 
     if not xla.backends_started():
@@ -342,6 +337,8 @@ def main(argv=None) -> int:
 
 __all__ = ["Shift", "FAMILY", "NAMES", "SEEDS", "family", "evaluate", "markdown",
            "group_masks", "group_ratios", "check_size", "main", "describe"]
+
+main = command(PROG, _run)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -19,7 +19,7 @@ from .. import _interrupt
 from .._interrupt import Interrupted
 from ..io import DirLock, LockedError
 
-__all__ = ["Parser", "UsageError", "error_line", "run_main", "check_out", "check_out_file",
+__all__ = ["Parser", "UsageError", "error_line", "run_main", "command", "check_out", "check_out_file",
            "check_cpu_devices",
            "remove_outputs", "StopFlag", "Interrupted", "lock_out", "is_disk_full",
            "check_resources"]
@@ -61,6 +61,17 @@ def run_main(prog: str, main, argv=None) -> int:
               file=sys.stderr)
         return 130
     return status
+
+
+def command(prog: str, run):
+    """``main(argv=None)`` for a tool whose body ``run(argv)`` raises ``ValueError`` for bad
+    input: its exit status through :func:`run_main` (one line and 2 for bad input)."""
+
+    def main(argv=None) -> int:
+        return run_main(prog, run, argv)
+
+    main.__doc__ = f"``{prog}``: its exit status (bad input: one line on stderr and 2)."
+    return main
 
 
 def lock_out(out: str, prog: str) -> DirLock:
