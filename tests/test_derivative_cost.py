@@ -27,16 +27,24 @@ def _positive(x):
     return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
 
 
-@pytest.mark.slow  # 12 fresh processes, each compiling (reverse mode: minutes under load)
+#: every estimator but plain "reverse": the same worker as "reverse-checkpoint" with
+#: checkpoint=None (the reverse-mode gradient without checkpointing is tested against
+#: central differences in tests/test_tuning.py), whose cold compile alone took 90 of the
+#: test's 307 s on the 2-core VM
+TINY = [e for e in DC.ESTIMATORS if e != "reverse"]
+
+
+@pytest.mark.slow  # 10 fresh processes, each compiling (reverse mode: ~90 s cold)
 def test_tiny_run_has_every_estimator(tmp_path):
     out = tmp_path / "cost.json"
     r = _run("--out", str(out), "--n", "2", "--t-final", "0.1", "--checkpoint", "10",
-             "--repeats", "1", "--compile-cache", str(tmp_path / "cache"))
+             "--repeats", "1", "--compile-cache", str(tmp_path / "cache"),
+             "--estimators", ",".join(TINY))
     assert r.returncode == 0, r.stderr[-3000:]
     doc = json.loads(out.read_text())
     assert doc["settings"]["n"] == 2 and doc["environment"]["cpu_count"] >= 1
     summary = {s["estimator"]: s for s in doc["summary"]}
-    assert sorted(summary) == sorted(DC.ESTIMATORS)
+    assert sorted(summary) == sorted(TINY)
     for name, s in summary.items():
         assert "error" not in s, s
         for k in ("steady_s", "compile_s_cold", "compile_s_warm", "first_call_s_cold",
@@ -47,7 +55,7 @@ def test_tiny_run_has_every_estimator(tmp_path):
     assert summary["mixed"]["rollouts_per_scenario_nominal"] == \
         summary["tanh"]["rollouts_per_scenario_nominal"] + 2 * 16
     rows = doc["rows"]
-    assert len(rows) == 2 * len(DC.ESTIMATORS)
+    assert len(rows) == 2 * len(TINY)
     for row in rows:  # a cold process found an empty cache folder, a warm one its entries
         if row["cache"] == "cold":
             assert row["cache_dir_entries_before"] == 0
@@ -57,9 +65,8 @@ def test_tiny_run_has_every_estimator(tmp_path):
             assert row["events_total"]["cache_hits"] > 0
     # reverse mode's VJP is the batch-mean ITAE row of the tanh Jacobian (float32)
     tanh = np.array(next(r["itae_gradient"] for r in rows if r["estimator"] == "tanh"))
-    for name in ("reverse", "reverse-checkpoint"):
-        g = np.array(next(r["itae_gradient"] for r in rows if r["estimator"] == name))
-        np.testing.assert_allclose(g, tanh, rtol=1e-3, atol=1e-6 * np.abs(tanh).max())
+    g = np.array(next(r["itae_gradient"] for r in rows if r["estimator"] == "reverse-checkpoint"))
+    np.testing.assert_allclose(g, tanh, rtol=1e-3, atol=1e-6 * np.abs(tanh).max())
 
 
 @pytest.mark.parametrize("args, words", [

@@ -359,27 +359,30 @@ def test_shipped_default_gains_load_and_carry_their_held_out_table():
 
 # --------------------------------------------------------------------------- hard sign
 
-@pytest.mark.slow  # ~193 s under load (--durations, shared 2-core VM)
+@pytest.mark.slow  # tracing only (the warning is raised while JAX traces a derivative): ~20 s
 def test_differentiating_a_hard_sign_controller_warns_and_names_the_alternatives():
     import warnings
 
-    def loss(k1, sign):
-        g = sj.SMFTCGains(k11=k1, k12=0.8, k21=0.1, k22=0.2, alpha=4.5, Gamma=0.1, eps=3.0)
-        m = sj.simulate(sj.paper_robot(), sj.smftc(g, sign=sign), sj.paper_fault(),
-                        t_final=0.2, dt=2e-3, metrics_only=True)
-        return m.itae[0] + m.chattering[1]
+    def loss(sign):
+        def f(k1):
+            g = sj.SMFTCGains(k11=k1, k12=0.8, k21=0.1, k22=0.2, alpha=4.5, Gamma=0.1, eps=3.0)
+            m = sj.simulate(sj.paper_robot(), sj.smftc(g, sign=sign), sj.paper_fault(),
+                            t_final=0.2, dt=2e-3, metrics_only=True)
+            return m.itae[0] + m.chattering[1]
+        return f
 
+    # make_jaxpr traces what jax.grad / jax.jacfwd would compile, without compiling it
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
-        jax.grad(loss)(0.15, "hard")
-        jax.jacfwd(loss)(0.15, "hard")
+        jax.make_jaxpr(jax.grad(loss("hard")))(0.15)
+        jax.make_jaxpr(jax.jacfwd(loss("hard")))(0.15)
     hits = [x for x in w if issubclass(x.category, sj.HardSignGradientWarning)]
     assert len(hits) >= 2 and "'tanh'" in str(hits[0].message) and "'ste'" in str(hits[0].message)
     with warnings.catch_warnings(record=True) as w:  # plain simulation and smooth signs: none
         warnings.simplefilter("always")
-        loss(0.15, "hard")
-        jax.grad(loss)(0.15, "tanh")
-        jax.grad(loss)(0.15, "ste")
+        jax.make_jaxpr(loss("hard"))(0.15)
+        jax.make_jaxpr(jax.grad(loss("tanh")))(0.15)
+        jax.make_jaxpr(jax.grad(loss("ste")))(0.15)
     assert not [x for x in w if issubclass(x.category, sj.HardSignGradientWarning)]
 
 
