@@ -415,3 +415,40 @@ def test_goals_selection_rule_prefers_itae_among_finalists_within_half_the_margi
 
     with pytest.raises(ValueError, match="select_rule = 'best' is invalid: must be one of margins, goals"):
         quick_config(select_rule="best")
+
+
+def test_faults_member_on_its_own_and_components_as_objective_groups():
+    """``components="base-faults-shifted"`` holds the ``faults`` member apart (group 2) from
+    the other members (1) and the training distribution (0); with ``component_groups`` the
+    worst-group objective also sees each component, so a candidate bad only on the faults
+    member's scenarios (which the scenario groups mix with others) is ranked below a
+    uniformly good one."""
+    from tuning.config import TuneConfig
+    from tuning.search import objective_value, with_components
+    from tuning.tuner import constraint_groups
+
+    comp = np.array([0, 1, 2, 3, 4, 5, 0, 2])
+    c = TuneConfig(components="base-faults-shifted")
+    faults = R.NAMES.index("faults") + 1
+    assert faults == 2
+    assert constraint_groups(c, comp).tolist() == [0, 1, 2, 1, 1, 1, 0, 2]
+    with pytest.raises(ValueError, match="component_groups = 1 is invalid"):
+        TuneConfig(component_groups=1)
+
+    sc, ref, uniform, _ = _group_case()
+    groups = np.tile([0, 1, 2], 20)  # every scenario group holds each component equally
+    bad = uniform.copy()
+    bad[groups == 2, I["itae"]] = 0.11  # worse on component 2 only
+    masks = R.group_masks(sc)
+    pooled = lambda t: float(t[:, I["itae"]].mean())
+    plain = objective_value("worst-group", bad, ref, masks, pooled(bad), group_min=10)
+    # diluted in every scenario group: at most 7 of the 20 of faults=1 are component 2
+    assert plain == pytest.approx((0.05 * 13 + 0.11 * 7) / 20)
+    both = with_components(masks, groups)
+    assert sorted(k for k in both if k.startswith("component=")) == \
+        ["component=0", "component=1", "component=2"]
+    assert objective_value("worst-group", bad, ref, both, pooled(bad), group_min=10) == \
+        pytest.approx(0.11)
+    assert objective_value("worst-group", uniform, ref, both, pooled(uniform), group_min=10) == \
+        pytest.approx(0.05)
+    assert with_components(masks, np.zeros(60, int)) is masks

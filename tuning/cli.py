@@ -35,8 +35,8 @@ _GOAL_FLAGS = [("--goal-itae", "itae"), ("--min-success", "success"), ("--max-ta
 _CONFIG_FLAGS = ("method", "budget", "population", "minibatch", "train_set", "sigma0", "lr",
                  "mu", "split", "t_final", "dt", "dtype", "seed", "holdout", "holdout_seed",
                  "delta_scenarios", "v0_max", "objective", "group_min", "mixture", "select_set",
-                 "member_margin", "components", "grad_estimator", "directions", "smooth_sigma",
-                 "robustness", "start_set", "start_horizon", "start_margin",
+                 "member_margin", "components", "component_groups", "grad_estimator",
+                 "directions", "smooth_sigma", "robustness", "start_set", "start_horizon", "start_margin",
                  "stress_set", "stress_success", "select_rule")
 
 
@@ -135,6 +135,9 @@ def parser():
             r.add_argument(flag, choices=kind, default=None, help=text)
         else:
             r.add_argument(flag, type=kind, default=None, help=text)
+    r.add_argument("--component-groups", action="store_const", const=True, default=None,
+                   help="with a group objective and --mixture: each --components component "
+                        "is also a group of the objective")
     g = p.add_argument_group("goals (ratios to the paper's gains on the same scenarios)")
     gd = d.goals
     for flag, field in _GOAL_FLAGS:

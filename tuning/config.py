@@ -52,7 +52,7 @@ LAM_MARGIN = 0.1
 SUCCESS_MARGIN = 0.3
 V0_MAX = 0.2
 #: how a mixture's ratio constraints are split (TuneConfig.components)
-COMPONENTS = ("members", "base-shifted", "base-initial-shifted", "pooled")
+COMPONENTS = ("members", "base-shifted", "base-initial-shifted", "base-faults-shifted", "pooled")
 
 
 #: the largest budget accepted: 10^8 rollouts, about 1600 default runs (a day and more on
@@ -111,8 +111,13 @@ class TuneConfig:
       components: with a mixture, the components the ratio constraints hold on: "members"
         (the training distribution and each shifted member), "base-shifted" (the training
         distribution and all shifted members together), "base-initial-shifted" (the same with
-        the ``initial`` member, whose torque peaks come at the start, on its own), or
-        "pooled" (the whole batch only).
+        the ``initial`` member, whose torque peaks come at the start, on its own),
+        "base-faults-shifted" (the same with the ``faults`` member on its own), or "pooled"
+        (the whole batch only).
+      component_groups: with a group objective and a mixture, each constraint component
+        (``components``) is also a scenario group of the objective, so a shifted member
+        held on its own also counts for ITAE (groups of fewer than ``group_min`` scenarios
+        per minibatch are left out, as every group).
       grad_estimator, directions, smooth_sigma: the gradient methods' slopes: "tanh"
         (pathwise, every term), "mixed" (tanh for ITAE, antithetic Gaussian smoothing of the
         true-sign values with ``directions`` pairs at scale ``smooth_sigma`` for the
@@ -172,6 +177,7 @@ class TuneConfig:
     select_set: int = 0
     member_margin: float | None = 0.0
     components: str = "members"
+    component_groups: bool = False
     # the start-transient and stress checks
     start_set: int = 0
     start_horizon: float = 0.5
@@ -225,6 +231,9 @@ class TuneConfig:
                              f"of {', '.join(GradientAL.ESTIMATORS)}")
         _int("directions", self.directions, 1)
         _pos("smooth_sigma", self.smooth_sigma)
+        if not isinstance(self.component_groups, bool):
+            raise ValueError(f"component_groups = {self.component_groups!r} is invalid: must "
+                             f"be True or False")
         if self.components not in COMPONENTS:
             raise ValueError(f"components = {self.components!r} is invalid: must be one of "
                              f"{', '.join(COMPONENTS)}")

@@ -66,7 +66,8 @@ class Context:
                  *, minibatch: int, population: int, devices=None, log=None,
                  objective: str = "mean", group_min: int = 16, select=None,
                  components=None, select_components=None, member_margin=None,
-                 start=None, start_components=None, start_settings=None, start_margin=0.05,
+                 component_groups=False, start=None, start_components=None, start_settings=None,
+                 start_margin=0.05,
                  stress=None, select_stress=None, stress_success=0.8, select_rule="margins"):
         n = len(train)
         if minibatch < 1 or n % minibatch:
@@ -97,6 +98,9 @@ class Context:
         self.spent = 0.0
         self.log = log or (lambda msg: None)
         self.masks = [group_masks(p) for p in self.parts]
+        self.component_groups = bool(component_groups)
+        if self.component_groups:  # each constraint component is a group of the objective too
+            self.masks = [with_components(m, c) for m, c in zip(self.masks, self.comp)]
         self.ref_terms = [self.values(self.theta0[None], k, count=False)[0]
                           for k in range(len(self.parts))]
         self.ref = [self.stats(t) for t in self.ref_terms]  # the paper's gains, per part
@@ -116,6 +120,8 @@ class Context:
         self.select_comp = (comp if select is None else
                             (np.zeros(len(select), int) if select_components is None
                              else np.asarray(select_components, int)))
+        if self.component_groups:
+            self.select_masks = with_components(self.select_masks, self.select_comp)
         self._init_start(start, start_components, start_settings, start_margin)
         # the stress set (TuneConfig.stress_set): deep faults under fast references, counted
         # for success only, one part per minibatch (and all of the validation one at the end)
@@ -276,6 +282,14 @@ class Context:
                                                self.select_masks, rat["itae"], self.group_min)
             out.append((rat, rank_key(rat, self.goals)))
         return out
+
+
+def with_components(masks: dict, comp) -> dict:
+    """``masks`` with one more group per mixture component (``component=K``) when the batch
+    has more than one (``Context(component_groups=True)``)."""
+    comp = np.asarray(comp, int)
+    cs = np.unique(comp)
+    return masks if len(cs) < 2 else {**masks, **{f"component={k}": comp == k for k in cs}}
 
 
 #: what the search minimises: the pooled mean ITAE ratio, the worst scenario group's ratio,

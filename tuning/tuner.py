@@ -93,11 +93,12 @@ def constraint_groups(config: TuneConfig, comp) -> np.ndarray:
     comp = np.asarray(comp, int)
     if config.components == "base-shifted":
         return (comp > 0).astype(int)
-    if config.components == "base-initial-shifted":
+    own = {"base-initial-shifted": "initial", "base-faults-shifted": "faults"}
+    if config.components in own:  # one member on its own (group 2), the rest together (1)
         from .robustness import NAMES
 
-        init = NAMES.index("initial") + 1
-        return np.where(comp == 0, 0, np.where(comp == init, 2, 1))
+        alone = NAMES.index(own[config.components]) + 1
+        return np.where(comp == 0, 0, np.where(comp == alone, 2, 1))
     if config.components == "pooled":
         return np.zeros_like(comp)
     return comp
@@ -174,6 +175,7 @@ class Tuner:
                                   devices=self.devices, log=self.log, objective=c.objective,
                                   group_min=c.group_min, select=select, components=comp,
                                   select_components=sel_comp, member_margin=c.member_margin,
+                                  component_groups=c.component_groups,
                                   start=start, start_components=start_comp,
                                   start_settings=self.start_settings(),
                                   start_margin=c.start_margin, stress=stress_set(c),
