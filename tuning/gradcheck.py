@@ -134,16 +134,29 @@ def objective_grad(stats, dstats, ref_stats, goals, mu=MU) -> np.ndarray:
 
 @dataclasses.dataclass
 class GateSettings:
+    """What the gradient gate measures (``python -m tuning.gradcheck``; each field is the flag
+    of the same name)."""
+
     estimator: str = "mixed"
+    """the slope estimator(s) under test, comma-separated (:data:`ESTIMATORS`)"""
     n: int = 64
+    """training scenarios per draw"""
     draws: int = 4
+    """independent scenario draws (the finite difference's standard error needs >= 4)"""
     steps: tuple = (0.05, 0.1)
+    """central-difference steps in theta units (0.1 is 10 % of a gain)"""
     sigma: float = 0.1
+    """the smoothing scale of the "smooth" and "mixed" estimators"""
     directions: int = 16
+    """antithetic direction pairs of the smoothing estimators"""
     t_final: float = 30.0
+    """rollout horizon [s]"""
     dt: float = 1e-3
+    """integration step [s]"""
     dtype: str = "float32"
+    """rollout precision (the tuner's: float32)"""
     seed: int = 4242
+    """the first draw's scenario seed"""
 
     def validate(self):
         names = [x.strip() for x in str(self.estimator).split(",")]
