@@ -56,7 +56,10 @@ PROFILES = {
                        loop=dict(n=2), agree_n=2, ivp=dict(n=1, t_final=0.01, time_cap=2.0, **_IVP)),
         gradient=dict(batch=2, t_final=0.02, checkpoints=[10], repeats=1,
                       modes=["forward", "reverse"]),
-        compile=dict(t_final=0.02, batch=2, grad_batch=2, checkpoint=10),
+        # no value_and_grad row: the gradient section's reverse rows compile the same
+        # program (tuning.loss through benchmarks.common.LossProgram), ~50 s cold each
+        compile=dict(t_final=0.02, batch=2, grad_batch=2, checkpoint=10,
+                     entries=["trajectory", "chunk"]),
         tuning=dict(kwargs={"profile": "smoke"}),
     ),
     # minutes on a quiet 2-core machine
@@ -91,6 +94,9 @@ PROFILES = {
 }
 
 SECTIONS = ("throughput", "baselines", "gradient", "compile", "tuning")
+#: the compile section's entry points (benchmarks._worker.task_compile; a profile's
+#: ``compile["entries"]`` may name fewer)
+COMPILE_ENTRIES = ("trajectory", "chunk", "value_and_grad")
 
 # --------------------------------------------------------------------------------------
 # subprocess plumbing
@@ -191,7 +197,7 @@ def build_tasks(cfg: dict, sections) -> list:
     if "compile" in sections:
         c = cfg["compile"]
         n_steps = int(round(c["t_final"] / dt))
-        for entry in ("trajectory", "chunk", "value_and_grad"):
+        for entry in c.get("entries", COMPILE_ENTRIES):
             out.append(("compile", 1, dict(task="compile", entry=entry, t_final=c["t_final"], dt=dt,
                                            batch=c["batch"], grad_batch=c["grad_batch"], seed=seed,
                                            engine=eng, checkpoint=_divisor_near(n_steps, c["checkpoint"]),

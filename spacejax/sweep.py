@@ -99,19 +99,19 @@ _COMPILED: dict = {}
 
 def _compiled_sweep(devices, args, *, n_steps, dt, window, lam_band, bounds):
     """``{device: compiled}``: jit(vmap(simulate)) for these argument shapes, compiled
-    ahead of time once per device (cached); args = (controller, nominal, one block)."""
+    ahead of time once per device and cached per device (a sweep on two devices after one
+    on the first compiles for the second only); args = (controller, nominal, one block).
+    The flag is True if anything was compiled."""
     leaves, treedef = jax.tree_util.tree_flatten(args)
-    key = (tuple(d.id for d in devices), treedef,
-           tuple((np.shape(x), str(x.dtype)) for x in leaves), n_steps, dt, window, lam_band,
-           bounds)
-    hit = _COMPILED.get(key)
-    if hit is not None:
-        return hit, False
-    local = _batch_fn(n_steps=n_steps, dt=dt, window=window, lam_band=lam_band, bounds=bounds,
-                      dtype=args[2].x0.q.dtype, decimate=None)
-    compiled = compile_for(local, args, devices)
-    _COMPILED[key] = compiled
-    return compiled, True
+    key = (treedef, tuple((np.shape(x), str(x.dtype)) for x in leaves), n_steps, dt, window,
+           lam_band, bounds)
+    missing = [d for d in devices if (key, d.id) not in _COMPILED]
+    if missing:
+        local = _batch_fn(n_steps=n_steps, dt=dt, window=window, lam_band=lam_band,
+                          bounds=bounds, dtype=args[2].x0.q.dtype, decimate=None)
+        for d, c in compile_for(local, args, missing).items():
+            _COMPILED[(key, d.id)] = c
+    return {d: _COMPILED[(key, d.id)] for d in devices}, bool(missing)
 
 
 @functools.lru_cache(maxsize=32)

@@ -196,8 +196,10 @@ def test_smoke_gradient_compile_and_tuning_sections(tmp_path):
     rev = [g for g in res["gradient"] if g["mode"] == "reverse"][0]
     assert rev["grad_finite"] and rev["grad_norm"] > 0 and rev["checkpoint"] == 10
     assert all(g["hwm_total_kb"] > 0 and g["median_s"] > 0 for g in res["gradient"])
-    rows = res["compile"]["rows"]
-    assert len(rows) == 3 and all("compile_s" in r for r in rows), rows
+    rows = res["compile"]["rows"]  # the smoke profile's entries (no value_and_grad: its
+    # program is the gradient section's reverse row)
+    assert [r["entry"].split(" ")[0] for r in rows] == ["simulate", "metrics-only"], rows
+    assert all("compile_s" in r for r in rows), rows
     assert all(r["n_compiles_second"] == 0 for r in rows), rows
     for sec in ("## 3.", "## 4.", "## 5."):
         assert sec in cp.stdout, sec

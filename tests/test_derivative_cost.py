@@ -18,28 +18,32 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PROG = "python -m benchmarks.derivative_cost"
 
 
-def _run(*args, timeout=1800):
+def _run(*args, timeout=1800, env=None):
     return subprocess.run([sys.executable, "-m", "benchmarks.derivative_cost", *args],
-                          capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+                          capture_output=True, text=True, cwd=ROOT, timeout=timeout, env=env)
 
 
 def _positive(x):
     return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
 
 
-#: every estimator but plain "reverse": the same worker as "reverse-checkpoint" with
-#: checkpoint=None (the reverse-mode gradient without checkpointing is tested against
-#: central differences in tests/test_tuning.py), whose cold compile alone took 90 of the
-#: test's 307 s on the 2-core VM
-TINY = [e for e in DC.ESTIMATORS if e != "reverse"]
+#: the estimators of the tiny run: each worker branch once. Left out: plain "reverse", the
+#: "reverse-checkpoint" worker with checkpoint=None (the reverse-mode gradient without
+#: checkpointing is tested against central differences in tests/test_tuning.py), whose cold
+#: compile alone took 90 of the test's 307 s on the 2-core VM; and "smooth", the same branch
+#: as "mixed" (both call tuning.gradcheck._estimate, tested in tests/test_gradcheck.py)
+TINY = [e for e in DC.ESTIMATORS if e not in ("reverse", "smooth")]
+#: the tiny run's workers compile with XLA's default setting: reverse mode compiled ~3x
+#: faster so (benchmarks/results/derivative_cost_reverse_*.json); the figures are not checked
+TINY_ENV = {**os.environ, "SPACEJAX_XLA_DEFAULTS": "1"}
 
 
-@pytest.mark.slow  # 10 fresh processes, each compiling (reverse mode: ~90 s cold)
+@pytest.mark.slow  # 8 fresh processes, each compiling
 def test_tiny_run_has_every_estimator(tmp_path):
     out = tmp_path / "cost.json"
     r = _run("--out", str(out), "--n", "2", "--t-final", "0.1", "--checkpoint", "10",
              "--repeats", "1", "--compile-cache", str(tmp_path / "cache"),
-             "--estimators", ",".join(TINY))
+             "--estimators", ",".join(TINY), env=TINY_ENV)
     assert r.returncode == 0, r.stderr[-3000:]
     doc = json.loads(out.read_text())
     assert doc["settings"]["n"] == 2 and doc["environment"]["cpu_count"] >= 1
@@ -51,9 +55,8 @@ def test_tiny_run_has_every_estimator(tmp_path):
                   "first_call_s_warm", "rollouts_per_scenario_measured", "peak_rss_mb"):
             assert _positive(s[k]), (name, k, s[k])
     assert summary["value"]["rollouts_per_scenario_measured"] == 1.0
-    assert summary["smooth"]["rollouts_per_scenario_nominal"] == 2 * 16
     assert summary["mixed"]["rollouts_per_scenario_nominal"] == \
-        summary["tanh"]["rollouts_per_scenario_nominal"] + 2 * 16
+        summary["tanh"]["rollouts_per_scenario_nominal"] + 2 * 16  # 16 antithetic pairs
     rows = doc["rows"]
     assert len(rows) == 2 * len(TINY)
     for row in rows:  # a cold process found an empty cache folder, a warm one its entries

@@ -16,7 +16,7 @@ def test_ste_sign_values_and_derivative():
     np.testing.assert_allclose(d, (1 - jnp.tanh(S / 0.05) ** 2) / 0.05, rtol=1e-12)
 
 
-@pytest.mark.slow  # ~165 s under load (--durations, shared 2-core VM)
+@pytest.mark.slow
 def test_ste_rollout_equals_hard_sign_and_has_gradient():
     robot = sj.paper_robot()
     run = lambda sign: sj.simulate(robot, sj.smftc(lam_hat0=(0.5, 0.8), sign=sign, sign_width=0.05),
@@ -31,5 +31,7 @@ def test_ste_rollout_equals_hard_sign_and_has_gradient():
         return sj.simulate(robot, sj.smftc(g, sign="ste"), t_final=1.0, dt=2e-3,
                            metrics_only=True).itae.sum()
 
-    g = jax.grad(itae)(3.0)
+    # forward mode, as the tuner takes it (tuning.engine.population_grads, sign="ste"); a
+    # reverse-mode compile of this rollout took ~60 s more on the 2-core VM
+    g = jax.jacfwd(itae)(3.0)
     assert np.isfinite(g) and g != 0.0

@@ -265,11 +265,24 @@ def test_resume_needs_a_checkpoint_and_a_corrupt_one_gets_one_line(tmp_path):
     assert r.returncode == 2 and "config.json" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
-@pytest.mark.slow  # ~14 s under load (--durations, shared 2-core VM)
-def test_resumed_run_equals_an_uninterrupted_one(tmp_path):
+#: per method: (config changes, rollouts past which the run is stopped); CMA-ES runs 100
+#: generations of 4 (a covariance pickled inexactly once showed only after tens of
+#: generations), hybrid is stopped in its gradient phase, after the CMA-ES one
+_RESUME_RUNS = {"cmaes": ({"budget": 6400}, 1600), "random": ({"budget": 6400}, 1600),
+                "gradient": ({"budget": 2000}, 400),
+                "hybrid": ({"budget": 2400, "split": 0.2}, 480)}
+
+
+@pytest.mark.slow  # 43 s for the four on the 2-core VM
+@pytest.mark.parametrize("method", search.METHODS)
+def test_resumed_run_equals_an_uninterrupted_one(tmp_path, method):
+    """Every method, stopped after a checkpointed step (its state pickled to DIR, as the
+    CLI's Ctrl-C leaves it) and resumed from DIR, ends with the gains, ratios and rollouts
+    of the uninterrupted run, bit for bit (the CLI's SIGINT and --resume: the test below)."""
     from tuning.tuner import Tuner
 
-    cfg = quick_config(delta=[0.05, 0.08], holdout=0)
+    over, past = _RESUME_RUNS[method]
+    cfg = quick_config(delta=[0.05, 0.08], holdout=0, method=method, **over)
     full = Tuner(cfg, None)
     full.setup()
     want = full.run()
@@ -277,21 +290,24 @@ def test_resumed_run_equals_an_uninterrupted_one(tmp_path):
     class Stop(Exception):
         pass
 
-    def stop_after_first(*a):
-        raise Stop
-
     out = str(tmp_path)
     first = Tuner(cfg, out)
     first.setup()
+
+    def stop_past(spent, *a):
+        if spent > past:
+            raise Stop
+
     with pytest.raises(Stop):
-        first.run(progress=stop_after_first)
+        first.run(progress=stop_past)
     again = Tuner(cfg, out)
     again.setup()
     again.load()
-    assert 0 < again.ctx.spent < cfg.budget
+    assert past < again.ctx.spent < cfg.budget
     got = again.run()
     assert np.array_equal(got["theta"], want["theta"])
     assert got["ratios"] == want["ratios"]
+    assert got["spent"] == want["spent"]
 
 
 @pytest.mark.slow
@@ -392,12 +408,8 @@ def test_differentiating_a_hard_sign_controller_warns_and_names_the_alternatives
 #: sent after a checkpoint lands mid-search) and the rollouts a checkpoint must have spent
 #: before the Ctrl-C (hybrid: past its switch to the gradient part, so that the Adam state
 #: goes through the checkpoint)
-_METHOD_RUNS = {
-    "cmaes": (["--budget", "16000"], 0),
-    "random": (["--budget", "16000"], 0),
-    "gradient": (["--budget", "2000"], 0),
-    "hybrid": (["--budget", "2400", "--split", "0.2"], 480),
-}
+#: the CLI test's run: (flags, rollouts past which it is interrupted: after the CMA-ES phase)
+_CLI_RUN = (["--budget", "2400", "--split", "0.2"], 480)
 
 
 @pytest.fixture(scope="module")
@@ -436,13 +448,16 @@ def test_a_pickled_cmaes_state_resumes_bit_for_bit():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", search.METHODS)
-def test_every_method_through_the_cli_run_ctrl_c_and_resume_to_the_same_result(
-        tmp_path, method, compile_cache):
+def test_cli_run_ctrl_c_and_resume_to_the_same_result(tmp_path, compile_cache):
+    """The command line: SIGINT mid-search exits 130 in one line naming --resume, and
+    --resume ends with the uninterrupted run's gains. One method, hybrid, whose checkpoint
+    holds both kinds of state (CMA-ES, then gradient steps); every method's resume is
+    checked in process above, through the same checkpoint file."""
     import signal
     import time
 
-    extra, past = _METHOD_RUNS[method]
+    method = "hybrid"
+    extra, past = _CLI_RUN
     args = CLI[:3] + ["--quick", "--delta", "0.05,0.08", "--holdout", "0", "--method", method,
                       "--compile-cache", compile_cache] + extra
     full, cut = tmp_path / "full", tmp_path / "cut"
