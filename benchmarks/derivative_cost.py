@@ -393,6 +393,9 @@ def parser():
                         "estimator, kept afterwards (default: a temporary folder, removed)")
     p.add_argument("--estimators", default=",".join(ESTIMATORS),
                    help=f"comma-separated among {', '.join(ESTIMATORS)} (default all)")
+    p.add_argument("--warm", default=None, metavar="LIST",
+                   help="the estimators also measured in a second process with the filled "
+                        "cache, comma-separated among --estimators, or 'none' (default: all)")
     p.add_argument("--t-final", type=float, default=30.0, help="horizon [s] (default 30)")
     p.add_argument("--dt", type=float, default=1e-3, help="step [s] (default 1e-3)")
     p.add_argument("--dtype", default="float32", help="rollouts (default float32, the tuner's)")
@@ -426,6 +429,11 @@ def _validate(a) -> list:
     if bad or not names or len(set(names)) != len(names):
         raise ValueError(f"--estimators {a.estimators!r} is invalid: must be among "
                          f"{', '.join(ESTIMATORS)}, comma-separated, each once")
+    if a.warm is not None and a.warm != "none":
+        warm = _csv(a.warm)
+        if not warm or any(x not in names for x in warm) or len(set(warm)) != len(warm):
+            raise ValueError(f"--warm {a.warm!r} is invalid: must be 'none' or among the "
+                             f"--estimators ({', '.join(names)}), comma-separated, each once")
     for flag, v, lo in (("--n", a.n, 1), ("--directions", a.directions, 1),
                         ("--checkpoint", a.checkpoint, 1), ("--repeats", a.repeats, 1)):
         if v < lo:
@@ -463,6 +471,7 @@ def _run(argv) -> int:
         print(MARK + json.dumps(res), flush=True)
         return 0
     names = _validate(a)
+    warm = names if a.warm is None else [] if a.warm == "none" else _csv(a.warm)
     tmp = None
     if a.compile_cache is None:
         tmp = root = tempfile.mkdtemp(prefix="derivative-cost-cache-")
@@ -476,16 +485,16 @@ def _run(argv) -> int:
     settings = {"n": a.n, "t_final": a.t_final, "dt": a.dt, "dtype": a.dtype,
                 "directions": a.directions, "sigma": a.sigma, "checkpoint": a.checkpoint,
                 "repeats": a.repeats, "steady_s": a.steady_s, "seed": a.seed, "theta": "paper",
-                "estimators": names}
+                "estimators": names, "warm": warm}
     rows = []
     try:
         for est in names:
             cache = os.path.join(root, est)
             os.makedirs(cache, exist_ok=True)
-            for state in ("cold", "warm"):
+            for state in ("cold", "warm") if est in warm else ("cold",):
                 task = dict(estimator=est, cache_dir=cache, cache_entries_before=_entries(cache),
                             **{k: v for k, v in settings.items()
-                               if k not in ("theta", "estimators")})
+                               if k not in ("theta", "estimators", "warm")})
                 log(f"{est} ({state} cache, {task['cache_entries_before']} entries) ...")
                 r = _spawn(task, a.timeout, a.max_rss_gb)
                 r["cache"] = state

@@ -93,8 +93,11 @@ th = th0 + 0.3 * np.random.default_rng(1).standard_normal((3, 8))
 out = {}
 for dtype in ("float32", "float64"):
     st = RolloutSettings(t_final=2.5, dt=2e-3, dtype=dtype)
-    out[dtype + "_d1"] = population_metrics(th, sc.take(np.arange(7)), [0.05, 0.07], st, devices=1)
-    out[dtype + "_d2"] = population_metrics(th, sc.take(np.arange(7)), [0.05, 0.07], st, devices=2)
+    if sys.argv[2] == "default":  # the tuner never asks for wide vectors (tuning.cli)
+        out[dtype + "_d1"] = population_metrics(th, sc.take(np.arange(7)), [0.05, 0.07], st,
+                                                devices=1)
+        out[dtype + "_d2"] = population_metrics(th, sc.take(np.arange(7)), [0.05, 0.07], st,
+                                                devices=2)
     # chunk sizes whose blocks used to leave lanes to a scalar remainder loop (9, 13)
     for cs in (1, 9, 13, 37):
         for nd in (1, 2):
@@ -118,7 +121,8 @@ np.savez(sys.argv[1], **out)
 def test_same_bits_for_any_device_count_and_block_size_with_fma(tmp_path, vectors):
     """XLA's default code generation (FMA on, no FMA-free flag), two host devices, XLA's
     256-bit vectors and the sweep CLI's 512-bit ones (spacejax.xla, on AVX-512 CPUs): the
-    tuner's population terms are bit-identical on 1 and 2 devices; the sweep's metrics for
+    tuner's population terms are bit-identical on 1 and 2 devices (256-bit only: the tuner
+    CLI never sets wide vectors); the sweep's metrics for
     every chunk size and device count; and resimulate's trajectories have the sweep's
     metrics, float32 and float64."""
     from spacejax import xla
@@ -130,15 +134,16 @@ def test_same_bits_for_any_device_count_and_block_size_with_fma(tmp_path, vector
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": flags,
            "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     out = tmp_path / "r.npz"
-    p = subprocess.run([sys.executable, "-c", _TWO, str(out)], env=env, cwd=ROOT,
+    p = subprocess.run([sys.executable, "-c", _TWO, str(out), vectors], env=env, cwd=ROOT,
                        capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
     r = np.load(out)
     import spacejax as sj
 
     for dtype in ("float32", "float64"):
-        assert np.isfinite(r[dtype + "_d1"]).any()
-        np.testing.assert_array_equal(r[dtype + "_d1"], r[dtype + "_d2"], err_msg=dtype)
+        if vectors == "default":
+            assert np.isfinite(r[dtype + "_d1"]).any()
+            np.testing.assert_array_equal(r[dtype + "_d1"], r[dtype + "_d2"], err_msg=dtype)
         for name in sj.Metrics._fields:
             base = r[f"sweep_{dtype}_37_1_{name}"]
             for cs in (1, 9, 13, 37):

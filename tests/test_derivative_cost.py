@@ -36,14 +36,16 @@ TINY = [e for e in DC.ESTIMATORS if e not in ("reverse", "smooth")]
 #: the tiny run's workers compile with XLA's default setting: reverse mode compiled ~3x
 #: faster so (benchmarks/results/derivative_cost_reverse_*.json); the figures are not checked
 TINY_ENV = {**os.environ, "SPACEJAX_XLA_DEFAULTS": "1"}
+#: measured again with the filled cache (--warm): the cheapest and the slowest to compile
+WARM = ("value", "reverse-checkpoint")
 
 
-@pytest.mark.slow  # 8 fresh processes, each compiling
+@pytest.mark.slow  # 6 fresh processes, each compiling
 def test_tiny_run_has_every_estimator(tmp_path):
     out = tmp_path / "cost.json"
     r = _run("--out", str(out), "--n", "2", "--t-final", "0.1", "--checkpoint", "10",
              "--repeats", "1", "--compile-cache", str(tmp_path / "cache"),
-             "--estimators", ",".join(TINY), env=TINY_ENV)
+             "--estimators", ",".join(TINY), "--warm", ",".join(WARM), env=TINY_ENV)
     assert r.returncode == 0, r.stderr[-3000:]
     doc = json.loads(out.read_text())
     assert doc["settings"]["n"] == 2 and doc["environment"]["cpu_count"] >= 1
@@ -51,14 +53,17 @@ def test_tiny_run_has_every_estimator(tmp_path):
     assert sorted(summary) == sorted(TINY)
     for name, s in summary.items():
         assert "error" not in s, s
-        for k in ("steady_s", "compile_s_cold", "compile_s_warm", "first_call_s_cold",
-                  "first_call_s_warm", "rollouts_per_scenario_measured", "peak_rss_mb"):
+        for k in ("steady_s", "compile_s_cold", "first_call_s_cold",
+                  "rollouts_per_scenario_measured", "peak_rss_mb"):
             assert _positive(s[k]), (name, k, s[k])
+        for k in ("compile_s_warm", "first_call_s_warm"):  # --warm: two of the four
+            assert _positive(s[k]) if name in WARM else s[k] is None, (name, k, s[k])
     assert summary["value"]["rollouts_per_scenario_measured"] == 1.0
     assert summary["mixed"]["rollouts_per_scenario_nominal"] == \
         summary["tanh"]["rollouts_per_scenario_nominal"] + 2 * 16  # 16 antithetic pairs
     rows = doc["rows"]
-    assert len(rows) == 2 * len(TINY)
+    assert [(r["estimator"], r["cache"]) for r in rows] == [
+        (e, c) for e in TINY for c in (("cold", "warm") if e in WARM else ("cold",))]
     for row in rows:  # a cold process found an empty cache folder, a warm one its entries
         if row["cache"] == "cold":
             assert row["cache_dir_entries_before"] == 0
@@ -76,6 +81,7 @@ def test_tiny_run_has_every_estimator(tmp_path):
     (["--n", "0"], "--n 0 is invalid: must be an integer >= 1"),
     (["--estimators", "value,adjoint"], "--estimators 'value,adjoint' is invalid"),
     (["--checkpoint", "7", "--t-final", "0.1"], "--checkpoint 7 is invalid: must divide"),
+    (["--estimators", "value", "--warm", "tanh"], "--warm 'tanh' is invalid"),
     ([], "--out FILE.json is required"),
 ])
 def test_bad_input_one_line_exit_2(tmp_path, args, words):
