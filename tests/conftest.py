@@ -24,16 +24,3 @@ import jax  # noqa: E402  (after the cache settings, which JAX reads when import
 
 # Physics checks run in float64; float32 paths are exercised with explicit dtypes.
 jax.config.update("jax_enable_x64", True)
-
-
-#: the test files that take longest (``--durations``, 2026-12-21), run first: with
-#: ``--dist loadfile`` the workers take files in collection order, so the long files start
-#: early and the short ones fill in at the end, instead of one worker finishing alone
-_LONG_FIRST = ("test_sweep.py", "test_tuner.py", "test_blocks.py", "test_derivative_cost.py",
-               "test_tuning.py", "test_benchmarks.py", "test_integrity.py", "test_shards.py",
-               "test_docs.py", "test_xla.py")
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {name: i for i, name in enumerate(_LONG_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file
