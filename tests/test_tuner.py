@@ -286,6 +286,11 @@ def test_resumed_run_equals_an_uninterrupted_one(tmp_path, method):
     full = Tuner(cfg, None)
     full.setup()
     want = full.run()
+    # the report's step cost (tuning.report.step_cost_text) is what the last step spent
+    from tuning.report import step_cost_text
+
+    last = want["spent"]["search"] - want["spent"]["last_step_from"]
+    assert f"costs {last / cfg.minibatch:g} x {cfg.minibatch} rollouts" in step_cost_text(cfg)
 
     class Stop(Exception):
         pass

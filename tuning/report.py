@@ -242,6 +242,20 @@ def markdown_goals(validation: dict, goals: Goals) -> str:
     return s
 
 
+def step_cost_text(config) -> str:
+    """What one step of the run's method costs in rollouts, in words (a tanh Jacobian
+    counts :data:`GRAD_COST`, each smoothing pair 2, a value 1, per minibatch scenario)."""
+    mb = config.minibatch
+    gen = f"a generation costs {config.population} x {mb} rollouts"
+    if config.method in ("cmaes", "random"):
+        return gen
+    est = config.grad_estimator
+    per = ((GRAD_COST if est in ("tanh", "mixed") else 1.0)
+           + (2 * config.directions if est in ("mixed", "smooth") else 0))
+    grad = f"a gradient step ({est} slopes) costs {per:g} x {mb} rollouts"
+    return grad if config.method == "gradient" else f"{gen}, {grad}"
+
+
 def budget_text(spent: dict | None, config) -> str:
     """What the run spent, against its budget, in words: the search's steps are never cut,
     so the last one may end past the budget (said, with its cost); the finalists'
@@ -254,7 +268,7 @@ def budget_text(spent: dict | None, config) -> str:
         last = srch - spent["last_step_from"]
         s += (f" (its last step began at {spent['last_step_from']:.0f}, with "
               f"{b - spent['last_step_from']:.0f} left, and cost {last:.0f}: a step is never "
-              f"cut, and a gradient step costs {GRAD_COST:g} x {config.minibatch} rollouts)")
+              f"cut; {step_cost_text(config)})")
     s += (f"; then {sel:.0f} to re-score the finalists after the budget; "
           f"{spent['total']:.0f} rollouts in all.")
     return s
