@@ -434,6 +434,11 @@ def test_faults_member_on_its_own_and_components_as_objective_groups():
     assert constraint_groups(c, comp).tolist() == [0, 1, 2, 1, 1, 1, 0, 2]
     with pytest.raises(ValueError, match="component_groups = 1 is invalid"):
         TuneConfig(component_groups=1)
+    with pytest.raises(ValueError, match="needs a group objective"):  # would do nothing
+        TuneConfig(component_groups=True, mixture=0.5)
+    with pytest.raises(ValueError, match="needs a group objective"):
+        TuneConfig(component_groups=True, objective="worst-group")
+    assert TuneConfig(component_groups=True, objective="worst-group", mixture=0.5).component_groups
 
     sc, ref, uniform, _ = _group_case()
     groups = np.tile([0, 1, 2], 20)  # every scenario group holds each component equally

@@ -36,7 +36,8 @@ _CONFIG_FLAGS = ("method", "budget", "population", "minibatch", "train_set", "si
                  "mu", "split", "t_final", "dt", "dtype", "seed", "holdout", "holdout_seed",
                  "delta_scenarios", "v0_max", "objective", "group_min", "mixture", "select_set",
                  "member_margin", "components", "component_groups", "grad_estimator",
-                 "directions", "smooth_sigma", "robustness", "start_set", "start_horizon", "start_margin",
+                 "directions", "smooth_sigma", "robustness", "start_set", "start_horizon",
+                 "start_margin",
                  "stress_set", "stress_success", "select_rule")
 
 

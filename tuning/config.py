@@ -234,6 +234,10 @@ class TuneConfig:
         if not isinstance(self.component_groups, bool):
             raise ValueError(f"component_groups = {self.component_groups!r} is invalid: must "
                              f"be True or False")
+        if self.component_groups and (self.objective == "mean" or not self.mixture):
+            raise ValueError(f"component_groups = True is invalid with objective = "
+                             f"{self.objective!r} and mixture = {self.mixture!r}: it needs a "
+                             f"group objective (worst-group, cvar-groups) and a mixture > 0")
         if self.components not in COMPONENTS:
             raise ValueError(f"components = {self.components!r} is invalid: must be one of "
                              f"{', '.join(COMPONENTS)}")
