@@ -18,7 +18,7 @@ from spacejax.cli import sweep as sw  # main(argv): the command line
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ["--n", "64", "--t-final", "6", "--chunk-size", "16", "--worst", "0", "--quiet",
         "--onset-min", "1", "--onset-max", "3", "--require", "max_tau<=60",
-        "--require", "rms_post<=0.05"]
+        "--require", "rms_post<=0.05", "--no-figures"]  # no claim here is about figures
 TABLES = ("scenarios.parquet", "scenarios.csv", "scenarios.npz")
 
 
@@ -58,7 +58,7 @@ def test_shards_merged_equal_one_run(shards, capsys):
     assert s1["shard"] == {"index": 1, "count": 3, "start": 21, "stop": 42}
     assert not (shards / "s1" / "scenarios.csv").exists()  # a shard writes its table only
     out = shards / "merged"
-    rc = sw.main(["merge", str(out), "--worst", "2"]
+    rc = sw.main(["merge", str(out), "--worst", "2", "--no-figures"]
                  + [str(shards / f"s{i}") for i in (2, 0, 1)])  # any order
     cap = capsys.readouterr()
     assert rc == 0, cap.err
@@ -68,6 +68,11 @@ def test_shards_merged_equal_one_run(shards, capsys):
     assert w == m and len(m["cases"]) == 2 and all(c["resim_metrics_equal"] for c in m["cases"])
     assert (out / "worst_trajectories.npz").read_bytes() == \
         (shards / "whole" / "worst_trajectories.npz").read_bytes()
+    for d in (shards / "whole", out):  # --no-figures: the tables and the report, no PNG
+        doc = json.loads((d / "summary.json").read_text())
+        assert doc["figures"] == {} and not list(d.glob("*.png")), d
+        assert not [f for f in doc["outputs"] if f.endswith(".png")], doc["outputs"]
+        assert ".png" not in (d / "report.md").read_text()
 
 
 @pytest.mark.slow  # ~26 s under load (--durations, shared 2-core VM)
@@ -111,7 +116,8 @@ def test_merge_refuses_missing_duplicated_foreign_and_corrupt_shards(shards, tmp
 def _proc(out, *extra, wait=True):
     cmd = [sys.executable, "-m", "spacejax.sweep", "--n", "600", "--t-final", "2", "--dt",
            "4e-3", "--chunk-size", "8", "--worst", "0", "--quiet", "--onset-min", "0.5",
-           "--onset-max", "1.5", "--require", "rms_post<=0.05", "--out", str(out), *extra]
+           "--onset-max", "1.5", "--require", "rms_post<=0.05", "--no-figures", "--out", str(out),
+           *extra]
     if wait:
         return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -140,13 +146,13 @@ def test_three_shards_one_interrupted_and_resumed_merge_to_one_run_byte_for_byte
     assert p.returncode == 130, err[-2000:]
     assert not (cut / "scenarios.parquet").exists()
     m = subprocess.run([sys.executable, "-m", "spacejax.sweep", "merge", str(tmp_path / "m"),
-                        *(str(tmp_path / f"s{i}") for i in range(3))], cwd=ROOT,
+                        "--no-figures", *(str(tmp_path / f"s{i}") for i in range(3))], cwd=ROOT,
                        capture_output=True, text=True, timeout=600)
     assert m.returncode == 2 and "not finished" in m.stderr and "--resume" in m.stderr, m.stderr
     r = _proc(cut, "--shard", "1/3", "--resume")
     assert r.returncode == 0, r.stderr[-2000:]
     m = subprocess.run([sys.executable, "-m", "spacejax.sweep", "merge", str(tmp_path / "m"),
-                        *(str(tmp_path / f"s{i}") for i in range(3))], cwd=ROOT,
+                        "--no-figures", *(str(tmp_path / f"s{i}") for i in range(3))], cwd=ROOT,
                        capture_output=True, text=True, timeout=600)
     assert m.returncode == 0, m.stderr[-2000:]
     _same_sweep(tmp_path / "whole", tmp_path / "m")

@@ -385,7 +385,7 @@ def test_cli_default_csv_is_byte_identical_across_chunks_devices_and_resimulates
     worst cases, re-simulated in full, have exactly the sweep's metrics."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     base = ["--n", "40", "--t-final", "1", "--dt", "2e-3", "--worst", "3", "--quiet",
-            "--onset-min", "0.2", "--onset-max", "0.8", "--seed", "3"]
+            "--onset-min", "0.2", "--onset-max", "0.8", "--seed", "3", "--no-figures"]
     csvs = {}
     for chunk, dev in (("5", "1"), ("16", "2"), ("37", "1")):
         out = tmp_path / f"c{chunk}_d{dev}"
@@ -409,7 +409,7 @@ def test_cli_compile_cache_is_filled_and_changes_no_result(tmp_path):
         "XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")}
     cache = tmp_path / "cache"
     base = [sys.executable, "-m", "spacejax.sweep", "--n", "6", "--t-final", "0.4", "--worst",
-            "0", "--quiet"]
+            "0", "--quiet", "--no-figures"]
     runs = []
     for k, extra in enumerate((["--compile-cache", str(cache)], ["--compile-cache", str(cache)],
                                [])):

@@ -278,7 +278,7 @@ def _redo_chunks(a) -> list[int]:
     return ks
 
 
-def _worst_cases(a, res, controller, worst):
+def _worst_cases(a, res, controller, worst, *, figure=True):
     """Re-simulate the worst scenarios: (summary entries, figure or None); writes the npz."""
     from ..plots import figure_worst
     from ..sweep import resimulate
@@ -306,11 +306,14 @@ def _worst_cases(a, res, controller, worst):
              f"lam ({r0['lam_1']:.2f}, {r0['lam_2']:.2f}), t_fault ({r0['t_fault_1']:.1f}, "
              f"{r0['t_fault_2']:.1f}) s, ramp ({r0['ramp_1']:.1f}, {r0['ramp_2']:.1f}) s, "
              f"m2 {r0['m2']:.2f} kg")
+    if not figure:
+        return info, None
     return info, figure_worst(trajs[0], res.scenarios.get(int(worst[0])), title)
 
 
 def _envelope(a, gains):
-    """The (lam1, lam2) envelope of all controllers: (summary entry, figure); writes the npz."""
+    """The (lam1, lam2) envelope of all controllers: (summary entry, figure or None, with
+    --no-figures); writes the npz."""
     from ..envelope import envelope_grid
     from ..plots import figure_envelope
 
@@ -322,7 +325,7 @@ def _envelope(a, gains):
     write_npz(os.path.join(a.out, "envelope.npz"),
               dict(x=env.x, y=env.y, **{f"{n}_success": env.grid(n) for n in env.results},
                    **{f"{n}_rms_error_last": env.grid(n, "rms_error_last") for n in env.results}))
-    return env.to_dict(), figure_envelope(env)
+    return env.to_dict(), None if a.no_figures else figure_envelope(env)
 
 
 def main(argv=None) -> int:
@@ -512,21 +515,26 @@ def _run(a, dist, gains, controller, notes) -> int:
     if not a.no_npz:
         write_npz(os.path.join(out, "scenarios.npz"), res.columns(), compressed=False)
     t_written = time.perf_counter()
-    signoff = sweep_tools.write_signoff(out, res, config, a.requirements, a.confidence)
-    figures = {"histograms": "histograms.png"}
-    save_figure(figure_histograms(res), os.path.join(out, "histograms.png"))
+    signoff = sweep_tools.write_signoff(out, res, config, a.requirements, a.confidence,
+                                        figures=not a.no_figures)
+    figures = {}
+    if not a.no_figures:
+        save_figure(figure_histograms(res), os.path.join(out, "histograms.png"))
+        figures["histograms"] = "histograms.png"
     _interrupt.check(f"after writing scenarios.csv (--resume writes the rest)")
     worst = res.worst(a.worst, a.worst_key)
     worst_info = []
     if len(worst):
-        worst_info, fig = _worst_cases(a, res, controller, worst)
-        save_figure(fig, os.path.join(out, "worst.png"))
-        figures["worst"] = "worst.png"
+        worst_info, fig = _worst_cases(a, res, controller, worst, figure=not a.no_figures)
+        if fig is not None:
+            save_figure(fig, os.path.join(out, "worst.png"))
+            figures["worst"] = "worst.png"
     grid = None
     if a.grid:
         grid, fig = _envelope(a, gains)
-        save_figure(fig, os.path.join(out, "envelope.png"))
-        figures["envelope"] = "envelope.png"
+        if fig is not None:
+            save_figure(fig, os.path.join(out, "envelope.png"))
+            figures["envelope"] = "envelope.png"
     config = {**res.config, **{k: v for k, v in config.items() if k != "chunk_size"}}
     outputs = ["scenarios.csv", "scenarios.npz", "summary.json", *figures.values()] + \
         (["worst_trajectories.npz"] if len(worst) else []) + (["envelope.npz"] if grid else []) + \

@@ -1,8 +1,8 @@
 """Sign-off parts of ``python -m spacejax.sweep`` (issue 24), kept out of cli/sweep.py:
 
 * the sweep options ``--require``, ``--confidence``, ``--shard I/N``, ``--no-csv``,
-  ``--no-npz`` (:func:`add_arguments`, :func:`check_args`) and what the sweep writes with
-  them: ``scenarios.parquet``, the requirements / percentile bounds / failure drivers in
+  ``--no-npz``, ``--no-figures`` (:func:`add_arguments`, :func:`check_args`) and what the
+  sweep writes with them: ``scenarios.parquet``, the requirements / percentile bounds / failure drivers in
   summary.json, ``report.md``, ``failures.csv``, ``drivers.png`` (:func:`write_signoff`);
 * a shard's outputs (:func:`finish_shard`);
 * the subcommands ``plan``, ``rerun`` and ``merge`` (:func:`subcommand`).
@@ -58,10 +58,14 @@ def add_arguments(p) -> None:
                    help="compute only task I of N (0 <= I < N) of this sweep: its "
                         "deterministic slice of the same scenarios, in its own --out; "
                         "combine with 'merge'")
-    g.add_argument("--no-csv", action="store_true",
-                   help="do not write scenarios.csv (scenarios.parquet has the same columns)")
-    g.add_argument("--no-npz", action="store_true",
-                   help="do not write scenarios.npz (scenarios.parquet has the same columns)")
+    same = "(scenarios.parquet has the same columns)"
+    for flag, text in (("--no-csv", f"do not write scenarios.csv {same}"),
+                       ("--no-npz", f"do not write scenarios.npz {same}"),
+                       ("--no-figures", "do not draw the PNG figures (histograms, drivers, "
+                                        "worst case, envelope), e.g. for batch runs; the "
+                                        "tables, trajectories, summary and report are "
+                                        "written as usual")):
+        g.add_argument(flag, action="store_true", help=text)
 
 
 def parse_shard(text) -> tuple[int, int] | None:
@@ -189,9 +193,10 @@ def _plot_requirement(requirements, arrays):
                                        -numeric.index(r)))
 
 
-def write_signoff(out, res, config, requirements, confidence, *, csv_written=True) -> dict:
-    """scenarios.parquet, report.md, failures.csv and drivers.png in ``out``; returns
-    {"signoff": section, "files": [...], "lines": printed lines}."""
+def write_signoff(out, res, config, requirements, confidence, *, csv_written=True,
+                  figures=True) -> dict:
+    """scenarios.parquet, report.md, failures.csv and (with ``figures``) drivers.png in
+    ``out``; returns {"signoff": section, "files": [...], "lines": printed lines}."""
     from ..drivers import dispersed_inputs, figure_drivers
     from ..plots import save_figure
     from ..table import write_failures, write_table
@@ -207,7 +212,7 @@ def write_signoff(out, res, config, requirements, confidence, *, csv_written=Tru
     n_fail = write_failures(os.path.join(out, "failures.csv"), cols, failed_by,
                             dispersed_inputs(cols))
     files = ["scenarios.parquet", "failures.csv", "report.md"]
-    if section["drivers"]["ranking"]:
+    if figures and section["drivers"]["ranking"]:
         req = _plot_requirement(requirements, arrays)
         fig = figure_drivers(cols, section["drivers"], req, arrays["margins"][req.text],
                              arrays["passed"]["all"])
@@ -559,6 +564,7 @@ def _merge(argv) -> int:
     p.add_argument("--force", action="store_true")
     p.add_argument("--no-csv", action="store_true")
     p.add_argument("--no-npz", action="store_true")
+    p.add_argument("--no-figures", action="store_true", help="as the sweep's --no-figures")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--worst", type=int, default=0,
                    help="worst cases to re-simulate, as the sweep's --worst (default 0)")
@@ -639,12 +645,15 @@ def _write_merged(a, res, meta, doc, reqs, conf, t0, shard_dirs) -> int:
         files.append("scenarios.npz")
     config = {k: v for k, v in (doc.get("config") or {}).items()}
     config.update(meta["sweep"])
-    so = write_signoff(out, res, config, reqs, conf)
+    so = write_signoff(out, res, config, reqs, conf, figures=not a.no_figures)
     t_written = time.perf_counter()
-    save_figure(figure_histograms(res), os.path.join(out, "histograms.png"))
-    files += so["files"] + ["histograms.png", "summary.json"]
-    figures = {"histograms": "histograms.png",
-               **({"drivers": "drivers.png"} if "drivers.png" in so["files"] else {})}
+    files += so["files"]
+    figures = {"drivers": "drivers.png"} if "drivers.png" in so["files"] else {}
+    if not a.no_figures:
+        save_figure(figure_histograms(res), os.path.join(out, "histograms.png"))
+        files.append("histograms.png")
+        figures = {"histograms": "histograms.png", **figures}
+    files.append("summary.json")
     worst = res.worst(a.worst, a.worst_key)
     worst_info = []
     if len(worst):  # as the sweep does (cli.sweep._worst_cases), with the sweep's CPU code
@@ -661,10 +670,13 @@ def _write_merged(a, res, meta, doc, reqs, conf, t0, shard_dirs) -> int:
         jax.config.update("jax_enable_x64", True)
         ns = SimpleNamespace(t_final=s["t_final"], dt=s["dt"], dtype=s["dtype"], out=out,
                              worst_key=a.worst_key)
-        worst_info, fig = _worst_cases(ns, res, _controller_of(s), worst)
-        save_figure(fig, os.path.join(out, "worst.png"))
-        figures["worst"] = "worst.png"
-        files += ["worst.png", "worst_trajectories.npz"]
+        worst_info, fig = _worst_cases(ns, res, _controller_of(s), worst,
+                                       figure=not a.no_figures)
+        if fig is not None:
+            save_figure(fig, os.path.join(out, "worst.png"))
+            figures["worst"] = "worst.png"
+            files.append("worst.png")
+        files.append("worst_trajectories.npz")
     write_json(os.path.join(out, "summary.json"), {
         "partial": False, "merged_from": [os.path.abspath(d) for d in shard_dirs],
         "config": {k: v for k, v in config.items() if k not in ("chunk_size",)},
