@@ -451,6 +451,9 @@ def _render_gradient(gr) -> list:
         L += [f"Loss: {'; '.join(desc)}. Fault onsets scaled into the horizon when it is "
               "shorter than 30 s. Peak RSS is the process high-water mark (VmHWM: JAX "
               "runtime, compilation and buffers); 'during runs' resets it after compiling.", ""]
+    if any(g.get("xla") == "xla-default" for g in gr):
+        L += ["XLA setting: XLA's default while-loop code (SPACEJAX_XLA_DEFAULTS=1), not "
+              "spacejax's small_loops setting (docs/performance.md).", ""]
     L += markdown_table(["mode", "batch", "horizon", "checkpoint", "compile [s]", "median [s]", "vs forward",
                  "RSS after compile [MiB]", "peak RSS [MiB]", "peak RSS during runs [MiB]", "note"],
                 [_gradient_row(g) for g in gr]) + [""]

@@ -54,8 +54,11 @@ PROFILES = {
         throughput=dict(batches=[2], t_final=0.02, repeats=1, budget_s=60),
         baselines=dict(controllers=["ctc"], vectorised=dict(batches=[2], t_final=0.01, repeats=1),
                        loop=dict(n=2), agree_n=2, ivp=dict(n=1, t_final=0.01, time_cap=2.0, **_IVP)),
+        # XLA's default while-loop code ("xla-default", SPACEJAX_XLA_DEFAULTS=1): reverse
+        # mode compiles ~3x faster so (benchmarks/results/derivative_cost_reverse_*.json);
+        # the smoke run checks the harness, not the figures
         gradient=dict(batch=2, t_final=0.02, checkpoints=[10], repeats=1,
-                      modes=["forward", "reverse"]),
+                      modes=["forward", "reverse"], xla="xla-default"),
         # no value_and_grad row: the gradient section's reverse rows compile the same
         # program (tuning.loss through benchmarks.common.LossProgram), ~50 s cold each
         compile=dict(t_final=0.02, batch=2, grad_batch=2, checkpoint=10,
@@ -193,7 +196,8 @@ def build_tasks(cfg: dict, sections) -> list:
                 out.append(("gradient", 1, dict(task="grad", mode=mode, batch=g["batch"],
                                                 t_final=g["t_final"], dt=dt, checkpoint=ck,
                                                 repeats=g["repeats"], seed=seed,
-                                                loss=cfg.get("loss", "auto"))))
+                                                loss=cfg.get("loss", "auto"),
+                                                xla=g.get("xla", "spacejax"))))
     if "compile" in sections:
         c = cfg["compile"]
         n_steps = int(round(c["t_final"] / dt))

@@ -77,6 +77,10 @@ def test_bad_block_is_refused_with_its_name(bad):
         blocks.check_block(bad)
 
 
+#: float64 with 512-bit vectors is 8 lanes a vector, as float32 with XLA's 256-bit ones (the
+#: default variant); the sweep CLI, which alone sets wide vectors, runs float32 by default
+DTYPES = {"default": ("float32", "float64"), "wide": ("float32",)}
+
 _TWO = r"""
 import sys
 import numpy as np, jax
@@ -91,7 +95,7 @@ sc = sj.sample_scenarios(5, 37, dist)
 th0 = from_gains(sj.paper_gains(), np.array([0.05, 0.07])).theta
 th = th0 + 0.3 * np.random.default_rng(1).standard_normal((3, 8))
 out = {}
-for dtype in ("float32", "float64"):
+for dtype in DTYPES[sys.argv[2]]:
     st = RolloutSettings(t_final=2.5, dt=2e-3, dtype=dtype)
     if sys.argv[2] == "default":  # the tuner never asks for wide vectors (tuning.cli)
         out[dtype + "_d1"] = population_metrics(th, sc.take(np.arange(7)), [0.05, 0.07], st,
@@ -113,7 +117,7 @@ for dtype in ("float32", "float64"):
             out[f"resim_{dtype}_{nd}_{k}"] = np.stack([np.asarray(getattr(t.metrics, k)) for t in trs])
     out["idx"] = idx
 np.savez(sys.argv[1], **out)
-"""
+""".replace("DTYPES[sys.argv[2]]", f"{DTYPES!r}[sys.argv[2]]")
 
 
 @pytest.mark.slow
@@ -122,9 +126,8 @@ def test_same_bits_for_any_device_count_and_block_size_with_fma(tmp_path, vector
     """XLA's default code generation (FMA on, no FMA-free flag), two host devices, XLA's
     256-bit vectors and the sweep CLI's 512-bit ones (spacejax.xla, on AVX-512 CPUs): the
     tuner's population terms are bit-identical on 1 and 2 devices (256-bit only: the tuner
-    CLI never sets wide vectors); the sweep's metrics for
-    every chunk size and device count; and resimulate's trajectories have the sweep's
-    metrics, float32 and float64."""
+    CLI never sets wide vectors); the sweep's metrics for every chunk size and device
+    count; and resimulate's trajectories have the sweep's metrics (the dtypes of DTYPES)."""
     from spacejax import xla
 
     if vectors == "wide" and not xla.has_avx512():
@@ -140,7 +143,7 @@ def test_same_bits_for_any_device_count_and_block_size_with_fma(tmp_path, vector
     r = np.load(out)
     import spacejax as sj
 
-    for dtype in ("float32", "float64"):
+    for dtype in DTYPES[vectors]:
         if vectors == "default":
             assert np.isfinite(r[dtype + "_d1"]).any()
             np.testing.assert_array_equal(r[dtype + "_d1"], r[dtype + "_d2"], err_msg=dtype)

@@ -36,8 +36,8 @@ TINY = [e for e in DC.ESTIMATORS if e not in ("reverse", "smooth")]
 #: the tiny run's workers compile with XLA's default setting: reverse mode compiled ~3x
 #: faster so (benchmarks/results/derivative_cost_reverse_*.json); the figures are not checked
 TINY_ENV = {**os.environ, "SPACEJAX_XLA_DEFAULTS": "1"}
-#: measured again with the filled cache (--warm): the cheapest and the slowest to compile
-WARM = ("value", "reverse-checkpoint")
+#: measured again with the filled cache (--warm): one of the four (the cache hit is what is checked)
+WARM = ("value",)
 
 
 @pytest.mark.slow  # 6 fresh processes, each compiling
@@ -56,7 +56,7 @@ def test_tiny_run_has_every_estimator(tmp_path):
         for k in ("steady_s", "compile_s_cold", "first_call_s_cold",
                   "rollouts_per_scenario_measured", "peak_rss_mb"):
             assert _positive(s[k]), (name, k, s[k])
-        for k in ("compile_s_warm", "first_call_s_warm"):  # --warm: two of the four
+        for k in ("compile_s_warm", "first_call_s_warm"):  # --warm: one of the four
             assert _positive(s[k]) if name in WARM else s[k] is None, (name, k, s[k])
     assert summary["value"]["rollouts_per_scenario_measured"] == 1.0
     assert summary["mixed"]["rollouts_per_scenario_nominal"] == \

@@ -141,6 +141,9 @@ def test_batched_delta_estimate_is_the_max_of_xi_along_one_by_one_trajectories()
     td.BATCH = 2  # 3 calls, the last one padded
     try:
         est = td.estimate_delta(sc, ctrl, t_final=2.0, dt=2e-3, decimate=5, floor=0.0)
+        # the floor (the same program: one padded call)
+        floored = td.estimate_delta(sc.take([0]), ctrl, t_final=2.0, dt=2e-3, decimate=5,
+                                    floor=10.0)
     finally:
         td.BATCH = old
     mx = np.zeros(2)
@@ -152,7 +155,6 @@ def test_batched_delta_estimate_is_the_max_of_xi_along_one_by_one_trajectories()
     assert est.n_scenarios == 5 and est.n_samples == 5 * 200
     np.testing.assert_allclose(est.max_abs_xi, mx, rtol=1e-6)
     assert (mx > 1e-3).all()  # payload mismatch: xi is not zero
-    floored = td.estimate_delta(sc.take([0]), ctrl, t_final=2.0, dt=2e-3, floor=10.0)
     np.testing.assert_array_equal(floored.delta, [10.0, 10.0])
 
 

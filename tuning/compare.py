@@ -25,8 +25,8 @@ from .problem import Goals, goal_met, statistics
 from .report import holdout_ratios
 
 PROFILES = {
-    # CI smoke: tiny horizons and sets, two seeds
-    "smoke": dict(seeds=(0, 1), methods=("cmaes", "random", "gradient", "hybrid"),
+    # CI smoke: tiny horizons and sets, one seed (it checks the harness, not the spread)
+    "smoke": dict(seeds=(0,), methods=("cmaes", "random", "gradient", "hybrid"),
                   config=dict(budget=2 * 4 * 16)),
     "quick": dict(seeds=(0, 1, 2), methods=("cmaes", "random", "hybrid", "gradient"),
                   config=dict(budget=8960, train_set=128, minibatch=128), holdout=256),

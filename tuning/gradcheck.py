@@ -143,12 +143,12 @@ class GateSettings:
     """training scenarios per draw"""
     draws: int = 4
     """independent scenario draws (the finite difference's standard error needs >= 4)"""
-    steps: tuple = (0.05, 0.1)
-    """central-difference steps in theta units (0.1 is 10 % of a gain)"""
     sigma: float = 0.1
     """the smoothing scale of the "smooth" and "mixed" estimators"""
     directions: int = 16
     """antithetic direction pairs of the smoothing estimators"""
+    steps: tuple = (0.05, 0.1)
+    """central-difference steps in theta units (0.1 is 10 % of a gain)"""
     t_final: float = 30.0
     """rollout horizon [s]"""
     dt: float = 1e-3
