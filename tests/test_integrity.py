@@ -26,7 +26,7 @@ from spacejax.cli import sweep as sweep_cli
 ROOT = Path(__file__).resolve().parents[1]
 # one tiny sweep shape for the in-process CLI runs (compiled once per test session)
 BASE = ["--n", "6", "--t-final", "0.2", "--chunk-size", "2", "--worst", "0", "--quiet",
-        "--onset-min", "0.05", "--onset-max", "0.1"]
+        "--onset-min", "0.05", "--onset-max", "0.1", "--no-figures"]  # figures: below
 
 
 def _run(out, *extra):

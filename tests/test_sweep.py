@@ -368,7 +368,8 @@ def test_cli_shards_over_requested_cpu_devices(tmp_path):
     out = tmp_path / "o"
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     r = subprocess.run([sys.executable, "-m", "spacejax.sweep", "--n", "4", "--t-final", "0.2",
-                        "--worst", "0", "--cpu-devices", "2", "--quiet", "--out", str(out)],
+                        "--worst", "0", "--cpu-devices", "2", "--quiet", "--no-figures",
+                        "--out", str(out)],
                        capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stderr
     s = json.loads((out / "summary.json").read_text())
@@ -540,7 +541,7 @@ def test_cli_lam_hat0_flag_is_validated(tmp_path, capsys):
 # ------------------------------------------------------------ streamed, resumable sweeps
 
 _STREAM = ["--n", "160", "--t-final", "20", "--chunk-size", "8", "--worst", "0",
-           "--onset-min", "0.5", "--onset-max", "2", "--cpu-devices", "1"]
+           "--onset-min", "0.5", "--onset-max", "2", "--cpu-devices", "1", "--no-figures"]
 
 
 def _sweep_proc(out, *extra, wait=True):

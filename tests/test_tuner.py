@@ -316,10 +316,9 @@ def test_resumed_run_equals_an_uninterrupted_one(tmp_path, method):
 
 
 @pytest.mark.slow
-def test_cli_quick_run_writes_gains_that_load_and_reproduce(tmp_path):
-    out = tmp_path / "o"
-    r = _cli(["--out", str(out), "--lam-bounds", "0.05,2"], timeout=900)
-    assert r.returncode == 0, r.stderr[-2000:]
+def test_cli_quick_run_writes_gains_that_load_and_reproduce(cli_run):
+    out, r = cli_run
+    assert r.returncode == 0, r.stderr[-2000:]  # gradient/hybrid: no pickling error any more
     doc = json.loads((out / "tuned_gains.json").read_text())
     assert {"gains", "constraint", "validation", "training", "config", "robustness"} <= set(doc)
     # the file and the summary say whether the goals were met (a --quick run misses some)
@@ -414,12 +413,23 @@ def test_differentiating_a_hard_sign_controller_warns_and_names_the_alternatives
 #: before the Ctrl-C (hybrid: past its switch to the gradient part, so that the Adam state
 #: goes through the checkpoint)
 #: the CLI test's run: (flags, rollouts past which it is interrupted: after the CMA-ES phase)
-_CLI_RUN = (["--budget", "2400", "--split", "0.2"], 480)
+_CLI_RUN = (["--method", "hybrid", "--budget", "2400", "--split", "0.2", "--lam-bounds",
+             "0.05,2"], 480)
 
 
 @pytest.fixture(scope="module")
 def compile_cache(tmp_path_factory):
     return str(tmp_path_factory.mktemp("compile-cache"))
+
+
+@pytest.fixture(scope="module")
+def cli_run(tmp_path_factory, compile_cache):
+    """One uninterrupted ``--quick`` command-line run (hybrid: CMA-ES, then gradient steps,
+    so both kinds of state go through its checkpoint): its outputs are checked by
+    test_cli_quick_run_..., and it is the reference of the Ctrl-C / --resume test."""
+    out = tmp_path_factory.mktemp("cli-run") / "o"
+    r = _cli(["--out", str(out), "--compile-cache", compile_cache] + _CLI_RUN[0], timeout=900)
+    return out, r
 
 
 def _checkpoint_spent(out) -> float:
@@ -453,7 +463,7 @@ def test_a_pickled_cmaes_state_resumes_bit_for_bit():
 
 
 @pytest.mark.slow
-def test_cli_run_ctrl_c_and_resume_to_the_same_result(tmp_path, compile_cache):
+def test_cli_run_ctrl_c_and_resume_to_the_same_result(tmp_path, compile_cache, cli_run):
     """The command line: SIGINT mid-search exits 130 in one line naming --resume, and
     --resume ends with the uninterrupted run's gains. One method, hybrid, whose checkpoint
     holds both kinds of state (CMA-ES, then gradient steps); every method's resume is
@@ -461,14 +471,12 @@ def test_cli_run_ctrl_c_and_resume_to_the_same_result(tmp_path, compile_cache):
     import signal
     import time
 
-    method = "hybrid"
     extra, past = _CLI_RUN
-    args = CLI[:3] + ["--quick", "--delta", "0.05,0.08", "--holdout", "0", "--method", method,
-                      "--compile-cache", compile_cache] + extra
-    full, cut = tmp_path / "full", tmp_path / "cut"
-    r = subprocess.run(args + ["--quiet", "--out", str(full)], capture_output=True, text=True,
-                       cwd=ROOT, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]  # gradient/hybrid: no pickling error any more
+    # the reference's flags, without its held-out scoring (it comes after the search)
+    args = CLI + ["--compile-cache", compile_cache] + extra + ["--holdout", "0"]
+    cut = tmp_path / "cut"
+    full, r = cli_run
+    assert r.returncode == 0, r.stderr[-3000:]
     want = json.loads((full / "tuned_gains.json").read_text())
 
     p = subprocess.Popen(args + ["--quiet", "--out", str(cut)], cwd=ROOT, text=True,
