@@ -77,9 +77,11 @@ def test_bad_block_is_refused_with_its_name(bad):
         blocks.check_block(bad)
 
 
-#: float64 with 512-bit vectors is 8 lanes a vector, as float32 with XLA's 256-bit ones (the
-#: default variant); the sweep CLI, which alone sets wide vectors, runs float32 by default
-DTYPES = {"default": ("float32", "float64"), "wide": ("float32",)}
+#: float32, the sweep CLI's and the tuner's default, 8 lanes a 256-bit vector (16 at 512
+#: bits). float64 FMA code (4 lanes at 256 bits) is checked bit for bit across chunk sizes
+#: in process and across device counts in a fresh one in tests/test_sweep.py
+#: (test_chunk_size_does_not_change_results, test_device_count_does_not_change_results)
+DTYPES = ("float32",)
 
 _TWO = r"""
 import sys
@@ -95,7 +97,7 @@ sc = sj.sample_scenarios(5, 37, dist)
 th0 = from_gains(sj.paper_gains(), np.array([0.05, 0.07])).theta
 th = th0 + 0.3 * np.random.default_rng(1).standard_normal((3, 8))
 out = {}
-for dtype in DTYPES[sys.argv[2]]:
+for dtype in DTYPES:
     st = RolloutSettings(t_final=2.5, dt=2e-3, dtype=dtype)
     if sys.argv[2] == "default":  # the tuner never asks for wide vectors (tuning.cli)
         out[dtype + "_d1"] = population_metrics(th, sc.take(np.arange(7)), [0.05, 0.07], st,
@@ -117,7 +119,7 @@ for dtype in DTYPES[sys.argv[2]]:
             out[f"resim_{dtype}_{nd}_{k}"] = np.stack([np.asarray(getattr(t.metrics, k)) for t in trs])
     out["idx"] = idx
 np.savez(sys.argv[1], **out)
-""".replace("DTYPES[sys.argv[2]]", f"{DTYPES!r}[sys.argv[2]]")
+""".replace("DTYPES", repr(DTYPES))
 
 
 @pytest.mark.slow
@@ -143,7 +145,7 @@ def test_same_bits_for_any_device_count_and_block_size_with_fma(tmp_path, vector
     r = np.load(out)
     import spacejax as sj
 
-    for dtype in DTYPES[vectors]:
+    for dtype in DTYPES:
         if vectors == "default":
             assert np.isfinite(r[dtype + "_d1"]).any()
             np.testing.assert_array_equal(r[dtype + "_d1"], r[dtype + "_d2"], err_msg=dtype)
