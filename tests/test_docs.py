@@ -112,8 +112,8 @@ def test_sweeps_md_pandas_block_runs(tmp_path):
     sweep = subprocess.run(
         [sys.executable, "-m", "spacejax.sweep", "--out", "out/sweep", "--n", "24",
          "--t-final", "20", "--onset-min", "2", "--onset-max", "8", "--lam-min", "0.02",
-         "--worst", "0", "--quiet"], cwd=tmp_path, env=env, capture_output=True, text=True,
-        timeout=900)
+         "--worst", "0", "--quiet", "--no-figures"], cwd=tmp_path, env=env,
+        capture_output=True, text=True, timeout=900)
     assert sweep.returncode == 0, sweep.stderr[-3000:]
     script = tmp_path / "pandas_example.py"
     script.write_text(as_script(DOCS / "sweeps.md", blocks))

@@ -17,7 +17,7 @@ from spacejax.drivers import failure_drivers, rankdata, spearman
 from spacejax.requirements import evaluate, parse_requirements
 
 BASE = ["--n", "64", "--t-final", "6", "--chunk-size", "16", "--worst", "0", "--quiet",
-        "--onset-min", "1", "--onset-max", "3"]
+        "--onset-min", "1", "--onset-max", "3", "--no-figures"]  # drivers.png: its own test
 REQS = ["max_tau<=60", "rms_post<=0.05"]
 
 
