@@ -338,9 +338,11 @@ def _interrupt_at(cmd, delay, cwd):
 @pytest.mark.slow
 @pytest.mark.parametrize("tool", ["sweep", "tuner"])
 def test_ctrl_c_at_any_phase_exits_130_in_one_line(tmp_path, tool):
-    """SIGINT at 1, 3, 6 and 10 s: start-up (imports), sampling, compilation and the run.
-    Before the fix: a 55-line KeyboardInterrupt traceback, then a segfault (139)."""
-    for delay in (1, 3, 6, 10):
+    """SIGINT at 1, 3 and 6 s: start-up (imports), sampling and compilation. Before the fix:
+    a 55-line KeyboardInterrupt traceback, then a segfault (139). A SIGINT during the run
+    itself (exit 130, one line) is sent, and resumed from, by the streamed-resume test of
+    test_sweep.py and the command-line resume test of test_tuner.py."""
+    for delay in (1, 3, 6):
         out = tmp_path / f"{tool}{delay}"
         cmd = ([sys.executable, "-m", "spacejax.sweep", "--n", "4000", "--quiet", "--worst", "0",
                 "--out", str(out)] if tool == "sweep" else
