@@ -147,23 +147,27 @@ def test_jax_started_first_gives_a_warning_and_no_flag():
 
 _SWEEP = """
 import sys, numpy as np, jax
-jax.config.update("jax_enable_x64", sys.argv[2] == "float64")
+jax.config.update("jax_enable_x64", True)  # as the sweep CLI: float32 runs by its dtype
 from spacejax import sweep as sw, xla
 state = xla.configure(reproducible=False)["small_loops"]
-assert state == sys.argv[3], state
+assert state == sys.argv[2], state
 sc = sw.sample_scenarios(3, 16)
-r = sw.run_sweep(sc, "smftc", t_final=2.0, dt=2e-3, chunk_size=16, progress=False)
-np.savez(sys.argv[1], **r.metrics._asdict())
+out = {}
+for dtype in ("float64", "float32"):
+    r = sw.run_sweep(sc, "smftc", t_final=2.0, dt=2e-3, chunk_size=16, progress=False,
+                     dtype=dtype)
+    out.update({f"{dtype}_{k}": v for k, v in r.metrics._asdict().items()})
+np.savez(sys.argv[1], **out)
 """
 
 
 @pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"),
                     reason="FMA-free code generation (--xla_cpu_max_isa=AVX) is x86 only")
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
 @pytest.mark.slow  # ~48 s under load (--durations, shared 2-core VM)
-def test_setting_does_not_change_results(tmp_path, dtype):
+def test_setting_does_not_change_results(tmp_path):
     """With FMA-free code (the sweep CLI's default) the one-function-per-loop code gives the
-    same bits as XLA's default runtime; with FMA the two differ only in contraction."""
+    same bits as XLA's default runtime, float64 and float32; with FMA the two differ only in
+    contraction."""
     out = {}
     for mode, opt_out, state in (("on", "0", "applied"),
                                  ("off", "1", "SPACEJAX_XLA_DEFAULTS set: not applied")):
@@ -171,13 +175,15 @@ def test_setting_does_not_change_results(tmp_path, dtype):
         env.update(JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_cpu_max_isa=AVX",
                    SPACEJAX_XLA_DEFAULTS=opt_out)
         path = tmp_path / f"{mode}.npz"
-        p = subprocess.run([sys.executable, "-c", _SWEEP, str(path), dtype, state], env=env,
+        p = subprocess.run([sys.executable, "-c", _SWEEP, str(path), state], env=env,
                            cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert p.returncode == 0, p.stderr[-3000:]
         out[mode] = np.load(path)
     for name in out["on"].files:
         np.testing.assert_array_equal(out["on"][name], out["off"][name], err_msg=name)
-    assert np.isfinite(out["on"]["rms_error"]).all()
+    for dtype in ("float64", "float32"):
+        assert np.isfinite(out["on"][f"{dtype}_rms_error"]).all()
+        assert out["on"][f"{dtype}_rms_error"].dtype == np.dtype(dtype)
 
 
 @pytest.mark.slow  # ~26 s under load (--durations, shared 2-core VM)
