@@ -2,8 +2,9 @@
 
 * the sweep options ``--require``, ``--confidence``, ``--shard I/N``, ``--no-csv``,
   ``--no-npz``, ``--no-figures`` (:func:`add_arguments`, :func:`check_args`) and what the
-  sweep writes with them: ``scenarios.parquet``, the requirements / percentile bounds / failure drivers in
-  summary.json, ``report.md``, ``failures.csv``, ``drivers.png`` (:func:`write_signoff`);
+  sweep writes with them: ``scenarios.parquet``, the requirements / percentile bounds /
+  failure drivers in summary.json, ``report.md``, ``failures.csv``, ``drivers.png``
+  (:func:`write_signoff`);
 * a shard's outputs (:func:`finish_shard`);
 * the subcommands ``plan``, ``rerun`` and ``merge`` (:func:`subcommand`).
 """
