@@ -12,7 +12,7 @@
 the JSON holds the brute-force count with its exact 95 % interval, every estimate with its
 interval, the spread and the coverage of the estimator's own intervals, and plain Monte
 Carlo at the default method's median runs (the brute force cut into disjoint batches).
-``--methods subset --keep OLD.json`` re-runs the default only and keeps the other methods'
+``--methods cross-entropy --keep OLD.json`` re-runs the default only and keeps the other methods'
 runs from an earlier output.
 """
 
@@ -34,20 +34,22 @@ T_FINAL = 6.0
 
 def brute_force(folder: str, cases, indicators: dict | None = None) -> dict:
     """Per case: n, failures, P and the exact 95 % Clopper-Pearson interval of the sweep's
-    chunks in ``folder``; ``indicators`` (if given) gets each case's failure flags, in the
-    sweep's scenario order."""
+    chunks in ``folder`` (several sweeps of other ``--seed``: folders joined by commas);
+    ``indicators`` (if given) gets each case's failure flags, in the sweeps' scenario
+    order."""
     from spacejax.metrics import Metrics
     from spacejax.requirements import margin_of_metrics, parse_requirement
     from spacejax.signoff import clopper_pearson_upper
 
-    files = sorted(glob.glob(os.path.join(folder, "chunks", "chunk_*.npz")))
-    if not files:
-        raise SystemExit(f"--brute {folder}: no chunks/chunk_*.npz there")
     out = {}
     parts = []
-    for f in files:
-        with np.load(f) as z:
-            parts.append(Metrics(**{k: z[k] for k in Metrics._fields}))
+    for one in folder.split(","):
+        files = sorted(glob.glob(os.path.join(one, "chunks", "chunk_*.npz")))
+        if not files:
+            raise SystemExit(f"--brute {one}: no chunks/chunk_*.npz there")
+        for f in files:
+            with np.load(f) as z:
+                parts.append(Metrics(**{k: z[k] for k in Metrics._fields}))
     m = Metrics(*[np.concatenate([getattr(p, k) for p in parts]) for k in Metrics._fields])
     n = len(m.status)
     for text in cases:
@@ -65,11 +67,12 @@ def brute_force(folder: str, cases, indicators: dict | None = None) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.reliability_validation")
-    p.add_argument("--brute", required=True)
+    p.add_argument("--brute", required=True,
+                   help="folder of a plain sweep (several, of other --seed: joined by commas)")
     p.add_argument("--out", required=True)
     p.add_argument("--budget", type=int, default=10_000)
     p.add_argument("--seeds", type=int, default=10)
-    p.add_argument("--methods", default="subset,form-is,cross-entropy")
+    p.add_argument("--methods", default="cross-entropy,subset,form-is")
     p.add_argument("--seeds-other", type=int, default=3,
                    help="seeds for the methods after the first")
     p.add_argument("--first-seed", type=int, default=0,
@@ -136,6 +139,10 @@ def main(argv=None) -> int:
                        "interval": list(r.interval), "rel_std_error": r.rel_std_error,
                        "runs": r.runs, "n_failures": r.n_failures, "wall_s":
                        time.perf_counter() - t0, "message": r.message}
+                if method == "cross-entropy":
+                    d = r.design[0]
+                    row.update(levels=len(d["levels"]), reached=d["reached"],
+                               n_eff=d["n_eff"], q=d["q"])
                 if method == "subset":
                     d = r.design[0]
                     row.update(levels=d["levels"], samples_per_level=d["samples_per_level"],
@@ -171,7 +178,9 @@ def summarise(doc: dict, flags: dict | None = None) -> dict:
     ``table_seeds_0_9`` over seeds 0-9 only (the issue's ten)."""
     doc = {**doc, "table": _table(doc, doc["runs"]),
            "table_seeds_0_9": _table(doc, [r for r in doc["runs"] if r["seed"] < 10])}
-    first = [r for r in doc["runs"] if r["method"] == "subset"]
+    from spacejax.reliability import DEFAULT_METHOD
+
+    first = [r for r in doc["runs"] if r["method"] == DEFAULT_METHOD]
     if flags and first:
         doc["plain_mc_equal_runs"] = plain_mc_at(flags, int(np.median([r["runs"] for r in first])))
     return doc

@@ -16,7 +16,7 @@ COMMANDS = (
     ("python -m spacejax.sweep --out DIR", "spacejax.sweep",
      "Monte-Carlo fault sweep of a controller: scenarios.csv, summary.json, figures"),
     ("python -m spacejax.sweep reliability --require EXPR --out DIR", "spacejax.sweep",
-     "rare failure probabilities (subset simulation, gradient FORM + importance sampling)"),
+     "rare failure probabilities (cross-entropy importance sampling, subset simulation, FORM)"),
     ("python -m tuning.optimize --out DIR", "tuning.optimize",
      "constrained SMFTC gain tuning (CMA-ES): tuned_gains.json, report.md, figures"),
     ("python -m tuning.robustness --gains FILE", "tuning.robustness",

@@ -1,19 +1,19 @@
 """Rare failure probabilities (1e-3 .. 1e-6) of a requirement over a scenario distribution,
-by importance sampling around design points found with the simulator's gradients (or by
-the cross-entropy method, without gradients).
+by importance sampling from a proposal fitted by the cross-entropy method (the default),
+subset simulation, or around design points found with the simulator's gradients.
 
 **The standard space.** Every continuous input of :class:`~spacejax.ScenarioDistribution`
 (residual gains, onsets, ramp durations, reference amplitudes and frequencies, masses and
 inertias, initial errors, the controller's initial state: :data:`INPUTS`) is a uniform
 ``lo + Phi(u) (hi - lo)`` of one independent standard normal ``u`` (its inverse CDF). The
-discrete inputs (how many joints fail, which one fails alone, which faults are ramps) are
-not mapped: the probability is split exactly over their :func:`configurations`,
+discrete inputs (how many joints fail, which one fails alone, which faults are ramps) have
+at most nine :func:`configurations` with known probabilities,
 
     P(fail) = sum_c P(c) P(fail | c),
 
-and each configuration's conditional probability is estimated in its own 24-dimensional
-standard space. Failures on either joint are two configurations, so a design point per
-configuration finds both failure regions.
+each with its own 24-dimensional standard space. Failures on either joint are two
+configurations, so a proposal (or design point) per set of failing joints finds both
+failure regions.
 
 **The limit state** ``g(u)`` is the requirement's margin (:mod:`spacejax.requirements`,
 the same syntax as the sweep's ``--require``) divided by its threshold's scale: failure
@@ -23,12 +23,19 @@ failure of the sweep.
 
 **Methods** (``method=``):
 
-* ``"subset"`` (the default; no gradients): subset simulation (Au & Beck 2001) in the full
-  standard space, the discrete inputs included as four more normals: nested levels of
-  conditional failure, each sampled by chains of preconditioned Crank-Nicolson moves; the
-  levels are planned to spend the whole budget, the standard error is the genealogical one
-  (over the first-level ancestors of the failing samples) and the interval log-normal.
-  Measured the most reliable of the four (docs/reliability.md).
+* ``"cross-entropy"`` (the default; no gradients): the cross-entropy method (Rubinstein;
+  Kurtz & Song 2013) fits a proposal over the whole input in levels: a probability per
+  configuration and, per set of failing joints, a Gaussian ``N(mu, Sigma)`` in the
+  standard space, moved and shaped only in the coordinates that stand out of their noise.
+  A tenth of the budget per level (elite fraction 0.1) until 0.1 of a level fails; the rest
+  is importance sampling from ``0.9 proposal + 0.1 distribution`` (weights at most 10),
+  with the normal interval of its standard error. Measured the most accurate of the four
+  at 10^4 runs (docs/reliability.md).
+* ``"subset"`` (no gradients): subset simulation (Au & Beck 2001) in the full standard
+  space, the discrete inputs included as four more normals: nested levels of conditional
+  failure, each sampled by chains of preconditioned Crank-Nicolson moves; the levels are
+  planned to spend the whole budget, the standard error is the genealogical one (over the
+  first-level ancestors of the failing samples) and the interval log-normal.
 * ``"form-is"`` (uses gradients): FORM's design point ``u* = argmin |u|`` on
   ``g(u) = 0`` per configuration. Directions come from the gradient of a smoothed
   (tanh-sign) rollout's margin, forward mode (one ``jacfwd`` = 24 tangents), the distance
@@ -36,14 +43,11 @@ failure of the sweep.
   Hasofer-Lind / Rackwitz-Fiessler; the smoothed gradient only steers, it is never the
   answer. Then importance sampling from the defensive mixture
   ``0.9 N(u*, I) + 0.1 N(0, I)`` (weights bounded by 10).
-* ``"cross-entropy"`` (no gradients): the proposal mean ``N(mu, I)`` is moved to the
-  failure region in levels (elite fraction 0.1, Rubinstein; Kurtz & Song 2013), then the
-  same importance sampling.
 * ``"mc"``: plain Monte Carlo from :func:`~spacejax.sample_scenarios` (the reference).
 
 The estimate comes with an interval: for subset simulation log-normal around its
 genealogical standard error, for the importance sampling methods the normal approximation
-of the stratified estimator (its standard error from the weighted samples); with no failure at all,
+(the standard error from the weighted samples); with no failure at all,
 the estimate is 0 and the interval's upper end is the exact Clopper-Pearson bound of the
 runs drawn from the distribution itself (the defensive share), never 0. See
 docs/reliability.md for the validation against brute force.
@@ -69,16 +73,19 @@ from .scenarios import ScenarioDistribution, Scenarios
 
 __all__ = ["INPUTS", "METHODS", "Configuration", "configurations", "failure_probability",
            "ReliabilityResult", "scenarios_from_normals", "LimitState", "estimate",
-           "MIN_BUDGET"]
+           "MIN_BUDGET", "DEFAULT_METHOD"]
 
 #: the continuous inputs, in the order of the standard-space coordinates
 INPUTS = ("lam_1", "lam_2", "t_fault_1", "t_fault_2", "ramp_1", "ramp_2", "amplitude_1",
           "amplitude_2", "omega_1", "omega_2", "m0", "m1", "m2", "J0", "J1", "J2", "dq0_1",
           "dq0_2", "dqd0_1", "dqd0_2", "lam_hat0_1", "lam_hat0_2", "v0_1", "v0_2")
 D = len(INPUTS)
-METHODS = ("subset", "form-is", "cross-entropy", "mc")
+METHODS = ("cross-entropy", "subset", "form-is", "mc")
+#: the method :func:`failure_probability` and the command use unless told (measured the most
+#: accurate at 10^4 runs, docs/reliability.md)
+DEFAULT_METHOD = "cross-entropy"
 #: smallest budget per method (rollouts): the searches need a few hundred
-MIN_BUDGET = {"subset": 1000, "form-is": 1500, "cross-entropy": 1500, "mc": 100}
+MIN_BUDGET = {"subset": 1000, "form-is": 1500, "cross-entropy": 1000, "mc": 100}
 _DEFENSIVE = 0.1  # share of the importance samples drawn from N(0, I)
 _RADII = np.linspace(0.5, 7.5, 15)  # the ray search's distances in the standard space
 _Z = {0.9: 1.6448536269514722, 0.95: 1.959963984540054, 0.99: 2.5758293035489004}
@@ -497,6 +504,218 @@ def _cross_entropy(ls: LimitState, rng, per_level: int, levels: int = 8, rho: fl
     return mu, reached, near, g_near, b_near
 
 
+def _log_phi(u):
+    return -0.5 * np.einsum("ij,ij->i", u, u) - 0.5 * u.shape[1] * math.log(2 * math.pi)
+
+
+def _log_normal(u, mu, chol):
+    """log N(u; mu, L L^T) per row, L lower triangular (D, D)."""
+    z = np.linalg.solve(chol, (u - mu).T).T
+    return (-0.5 * np.einsum("ij,ij->i", z, z) - np.log(np.diag(chol)).sum()
+            - 0.5 * u.shape[1] * math.log(2 * math.pi))
+
+
+def _fit_gaussian(u, w, sigma_min: float, full: bool):
+    """The weighted mean and covariance of the elites ``u`` (weights ``w``), kept at
+    N(0, I) in every coordinate that does not stand out of its noise: a mean beyond
+    ``3 / sqrt(n_eff)`` or a standard deviation beyond ``1 +- 3 / sqrt(2 n_eff)``. The
+    covariance is fitted on those coordinates only (``full``: with their correlations, else
+    diagonal), its eigenvalues at least ``sigma_min^2``. None when n_eff < 5."""
+    n_eff = w.sum() ** 2 / (w ** 2).sum()
+    if n_eff < 5:
+        return None
+    m = (w[:, None] * u).sum(axis=0) / w.sum()
+    dev = u - m
+    s = np.sqrt((w[:, None] * dev ** 2).sum(axis=0) / w.sum())
+    moved = (np.abs(m) > 3.0 / math.sqrt(n_eff)) | (np.abs(s - 1.0) > 3.0 / math.sqrt(2 * n_eff))
+    mu, cov = np.where(moved, m, 0.0), np.eye(u.shape[1])
+    k = np.nonzero(moved)[0]
+    if len(k):
+        block = (w[:, None] * dev[:, k]).T @ dev[:, k] / w.sum()
+        if not full:
+            block = np.diag(np.diag(block))
+        lam, vec = np.linalg.eigh(block)
+        cov[np.ix_(k, k)] = (vec * np.maximum(lam, sigma_min ** 2)) @ vec.T
+    return mu, cov
+
+
+def _weighted_gaussian(X, w, sigma_min, full):
+    m = (w[:, None] * X).sum(axis=0) / w.sum()
+    dev = X - m
+    block = (w[:, None] * dev).T @ dev / w.sum()
+    if not full:
+        block = np.diag(np.diag(block))
+    lam, vec = np.linalg.eigh(block)
+    return m, (vec * np.maximum(lam, sigma_min ** 2)) @ vec.T
+
+
+def _log_normal_full(X, m, cov):
+    return _log_normal(X, m, np.linalg.cholesky(cov))
+
+
+def _fit_mixture(u, w, sigma_min: float, full: bool, components: int):
+    """:func:`_fit_gaussian` with up to ``components`` Gaussians (EM on the weighted
+    elites, in the coordinates that stand out; the rest N(0, 1)): a list of (weight, mean,
+    covariance). A second component is kept only where it raises the weighted
+    log-likelihood by more than BIC's penalty for its parameters (at n_eff samples) and
+    holds at least 5 % of the weight; else one Gaussian."""
+    one = _fit_gaussian(u, w, sigma_min, full)
+    if one is None:
+        return None
+    mu1, cov1 = one
+    k = np.nonzero((mu1 != 0.0) | (np.abs(np.diag(cov1) - 1.0) > 1e-12))[0]
+    n_eff = w.sum() ** 2 / (w ** 2).sum()
+    if components < 2 or len(k) == 0 or n_eff < 40:
+        return [(1.0, mu1, cov1)]
+    X, wn = u[:, k], w / w.sum()
+    m = wn @ X
+    lam, vec = np.linalg.eigh((wn[:, None] * (X - m)).T @ (X - m))
+    side = (X - m) @ vec[:, -1] >= 0
+    resp = np.stack([~side, side], axis=1).astype(float)
+    dim = len(k)
+    for _ in range(30):
+        nk = wn @ resp
+        if nk.min() < 0.05:
+            return [(1.0, mu1, cov1)]
+        comps = [(nk[c],) + _weighted_gaussian(X, wn * resp[:, c], sigma_min, full)
+                 for c in range(2)]
+        logp = np.stack([math.log(pc) + _log_normal_full(X, mc, cc) for pc, mc, cc in comps],
+                        axis=1)
+        top = logp.max(axis=1, keepdims=True)
+        resp = np.exp(logp - top)
+        resp /= resp.sum(axis=1, keepdims=True)
+    ll2 = float(wn @ (top[:, 0] + np.log(np.exp(logp - top).sum(axis=1))))
+    ll1 = float(wn @ _log_normal_full(X, mu1[k], cov1[np.ix_(k, k)]))
+    extra = dim + (dim * (dim + 1) // 2 if full else dim) + 1
+    if n_eff * (ll2 - ll1) <= 0.5 * extra * math.log(n_eff):
+        return [(1.0, mu1, cov1)]
+    out = []
+    for pc, mc, cc in comps:
+        mu, cov = np.zeros(u.shape[1]), np.eye(u.shape[1])
+        mu[k], cov[np.ix_(k, k)] = mc, cc
+        out.append((float(pc), mu, cov))
+    return out
+
+
+def _adaptive_cross_entropy(ls: LimitState, rng, budget: int, rho: float = 0.1,
+                            max_levels: int = 6, smooth: float = 0.7, sigma_min: float = 0.5,
+                            full: bool = True, components: int = 2):
+    """The cross-entropy method (Rubinstein; Kurtz & Song 2013) over the whole input:
+    the proposal is a categorical ``q`` over the configurations times, per set of failing
+    joints, a mixture of up to ``components`` Gaussians ``N(mu, Sigma)`` in the standard
+    space. Each level draws ``budget / 10`` scenarios, takes the ``rho`` quantile of g as
+    its level (0 once that many fail) and refits ``q`` and the Gaussians to the elites
+    weighted by their likelihood ratio p / q (:func:`_fit_mixture`: only the coordinates
+    that stand out of their noise move, else the proposal drifts in the two dozen inputs a
+    failure does not depend on and the weights degenerate; a single Gaussian is smoothed,
+    ``smooth`` new and the rest old, as is ``q``). The levels stop when the level stalls
+    (not lower twice in a row) or after ``max_levels``. The rest of the budget is
+    importance sampling from the defensive mixture ``0.9 q N(mu, Sigma) + 0.1 p N(0, I)``
+    (p the configurations' probabilities), whose weight p phi / mixture is at most 10.
+
+    Returns a dict: estimate, se, failures, history, levels, reached, the fitted proposal,
+    the most likely failing sample per set of failing joints (highest p(c) phi(u); the
+    most likely first) and the
+    number of samples drawn from the distribution itself (the first level and the
+    defensive share: the zero-failure bound)."""
+    probs = np.array([c.prob for c in ls.configs])
+    C = len(probs)
+    groups = sorted({c.failing for c in ls.configs})
+    grp = np.array([groups.index(c.failing) for c in ls.configs])
+    G = len(groups)
+    q = probs.copy()
+    # per group: a mixture of (weight, mean, covariance, its Cholesky factor)
+    mix = [[(1.0, np.zeros(D), np.eye(D), np.eye(D))] for _ in range(G)]
+    per = max(100, budget // 10)
+    start = ls.runs
+    best = {}  # group -> (log density, u, configuration)
+
+    def draw(cfg, z, pick):
+        u = np.empty_like(z)
+        for j in range(G):
+            cum = np.cumsum([c[0] for c in mix[j]])
+            comp = np.minimum(np.searchsorted(cum / cum[-1], pick), len(cum) - 1)
+            for c, (_, m, _, L) in enumerate(mix[j]):
+                sel = (grp[cfg] == j) & (comp == c)
+                u[sel] = m + z[sel] @ L.T
+        return u
+
+    def log_q(u, cfg):
+        out = np.zeros(len(u))
+        for j in range(G):
+            sel = grp[cfg] == j
+            if sel.any():
+                parts = [math.log(pc) + _log_normal(u[sel], m, L) for pc, m, _, L in mix[j]]
+                out[sel] = np.logaddexp.reduce(np.stack(parts), axis=0)
+        return np.log(np.maximum(q[cfg], 1e-300)) + out
+
+    def note_failures(u, cfg, g):
+        lp = np.log(probs[cfg]) + _log_phi(u)
+        for i in np.nonzero(g < 0)[0]:
+            j = grp[cfg[i]]
+            if j not in best or lp[i] > best[j][0]:
+                best[j] = (lp[i], u[i].copy(), int(cfg[i]))
+
+    levels, reached, plain = [], False, 0
+    for _ in range(max_levels):
+        if budget - (ls.runs - start) < 2 * per:
+            break
+        cfg = rng.choice(C, per, p=q)
+        u = draw(cfg, rng.standard_normal((per, D)), rng.random(per))
+        g = ls.value(u, cfg)
+        plain += per if not levels else 0
+        note_failures(u, cfg, g)
+        logw = np.log(probs[cfg]) + _log_phi(u) - log_q(u, cfg)
+        level = max(float(np.quantile(g, rho)), 0.0)
+        elite = g <= level
+        levels.append({"level": level, "failures": int((g < 0).sum())})
+        # stalled: the level did not come down twice in a row (once can be noise); the rest
+        # of the budget goes to the sampling
+        stalled = len(levels) >= 3 and level >= levels[-2]["level"] >= levels[-3]["level"]
+        if not elite.any() or not np.isfinite(level) or stalled:
+            break
+        w = np.where(elite, np.exp(logw - logw[elite].max()), 0.0)
+        q = smooth * np.bincount(cfg, weights=w, minlength=C) / w.sum() + (1 - smooth) * q
+        for j in range(G):
+            sel = (grp[cfg] == j) & elite
+            fit = _fit_mixture(u[sel], w[sel], sigma_min, full, components) \
+                if sel.sum() > 1 else None
+            if fit is None:
+                continue
+            if len(fit) == 1 and len(mix[j]) == 1:  # one Gaussian: smoothed
+                _, m0, c0, _ = mix[j][0]
+                fit = [(1.0, smooth * fit[0][1] + (1 - smooth) * m0,
+                        smooth * fit[0][2] + (1 - smooth) * c0)]
+            mix[j] = [(pc, m, c, np.linalg.cholesky(c)) for pc, m, c in fit]
+        if level <= 0.0:
+            reached = True
+            break
+    spent = ls.runs - start
+    n = budget - spent
+    defensive = rng.random(n) < _DEFENSIVE
+    cfg = np.where(defensive, rng.choice(C, n, p=probs), rng.choice(C, n, p=q))
+    z = rng.standard_normal((n, D))
+    u = np.where(defensive[:, None], z, draw(cfg, z, rng.random(n)))
+    g = ls.value(u, cfg)
+    note_failures(u, cfg, g)
+    lp = np.log(probs[cfg]) + _log_phi(u)
+    lq = np.logaddexp(math.log(1 - _DEFENSIVE) + log_q(u, cfg), math.log(_DEFENSIVE) + lp)
+    w = np.where(g < 0, np.exp(lp - lq), 0.0)
+    est = float(w.mean())
+    se = float(w.std(ddof=1) / math.sqrt(n)) if n > 1 else math.inf
+    hist = [(spent + m, float(w[:m].mean())) for m in np.linspace(n / 10, n, 10).astype(int)
+            if m > 0]
+    proposal = [{"failing": list(groups[j]), "components": [
+        {"weight": pc, "mu": m.tolist(), "sigma": np.sqrt(np.diag(c)).tolist()}
+        for pc, m, c, _ in mix[j]]} for j in range(G)]
+    return {"estimate": est, "se": se, "failures": int((g < 0).sum()), "history": hist,
+            "levels": levels, "reached": reached, "q": q.tolist(), "proposal": proposal,
+            "best": sorted(best.values(), key=lambda b: -b[0]),
+            "plain": plain + int(defensive.sum()),
+            "n_eff": float(w.sum() ** 2 / (w ** 2).sum()) if w.sum() > 0 else 0.0,
+            "samples": n, "per": per}
+
+
 def _importance_sampling(ls: LimitState, rng, centers, n_per, confidence):
     """Stratified defensive importance sampling; (estimate, SE, failures, history,
     zero-failure upper bound)."""
@@ -534,7 +753,7 @@ def _importance_sampling(ls: LimitState, rng, centers, n_per, confidence):
     return est, math.sqrt(var), int((g < 0).sum()), hist, upper
 
 
-def estimate(ls: LimitState, *, method: str = "subset", budget: int = 10_000,
+def estimate(ls: LimitState, *, method: str = DEFAULT_METHOD, budget: int = 10_000,
              confidence: float = 0.95, seed: int = 0) -> ReliabilityResult:
     """P(g < 0) for a :class:`LimitState` (or any object with its ``configs``, ``value``,
     ``gradient``, ``runs``); see :func:`failure_probability`."""
@@ -587,6 +806,8 @@ def estimate(ls: LimitState, *, method: str = "subset", budget: int = 10_000,
                                  rel_std_error=float(se / est) if est > 0 else math.inf,
                                  runs=int(ls.runs - start), method=method, n_failures=nf,
                                  design_points=dps, design=design, history=hist, message=msg)
+    if method == "cross-entropy":
+        return _cross_entropy_result(ls, rng, budget, confidence, start)
     design, centers, message = [], np.zeros((C, D)), ""
     if method == "form-is":
         centers, radius = _design_points(ls, rng)
@@ -629,13 +850,7 @@ def estimate(ls: LimitState, *, method: str = "subset", budget: int = 10_000,
         raise AssertionError("unreachable")  # handled above
     else:
         est, se, nf, hist, upper = _importance_sampling(ls, rng, centers, n_per, confidence)
-        if nf == 0:
-            lo, hi = 0.0, float(upper)
-            message = (message + "; " if message else "") + \
-                f"no scenario failed: P < {upper:.3g} at confidence {confidence:g}"
-        else:
-            zc = _z(confidence)
-            lo, hi = max(0.0, est - zc * se), est + zc * se
+        lo, hi, message = _sampling_interval(est, se, nf, upper, confidence, message)
     dps = None
     if method != "mc" and found.any() and hasattr(ls, "nominal"):
         idx = np.nonzero(found)[0]
@@ -647,6 +862,60 @@ def estimate(ls: LimitState, *, method: str = "subset", budget: int = 10_000,
                              confidence=confidence, std_error=float(se), rel_std_error=float(rel),
                              runs=int(ls.runs - start), method=method, n_failures=int(nf),
                              design_points=dps, design=design, history=hist, message=message)
+
+
+def _sampling_interval(est, se, nf, upper, confidence, message):
+    """(low, high, message) of an importance-sampling estimate: ``est +- z se``, or with no
+    failure (0, ``upper``: the exact bound of the runs drawn from the distribution itself),
+    said in the message."""
+    if nf == 0:
+        message = (message + "; " if message else "") + \
+            f"no scenario failed: P < {upper:.3g} at confidence {confidence:g}"
+        return 0.0, float(upper), message
+    zc = _z(confidence)
+    return max(0.0, est - zc * se), est + zc * se, message
+
+
+def _cross_entropy_result(ls, rng, budget, confidence, start) -> ReliabilityResult:
+    """:func:`estimate` for ``method="cross-entropy"``."""
+    from .signoff import clopper_pearson_upper
+
+    out = _adaptive_cross_entropy(ls, rng, budget)
+    est, se, nf = out["estimate"], out["se"], out["failures"]
+    message = ""
+    if not out["reached"]:
+        message = (f"the cross-entropy levels did not reach the failure region in "
+                   f"{len(out['levels'])} levels (last level g <= {out['levels'][-1]['level']:.3g})"
+                   if out["levels"] else "the budget left no cross-entropy level")
+    up = clopper_pearson_upper(0, max(out["plain"], 1), confidence)
+    lo, hi, message = _sampling_interval(est, se, nf, up, confidence, message)
+    design = [{"levels": out["levels"], "reached": out["reached"], "q": out["q"],
+               "configurations": [c.name for c in ls.configs], "proposal": out["proposal"],
+               "n_eff": out["n_eff"], "samples": out["samples"]}]
+    dps = None
+    if out["best"]:
+        u = np.array([b[1] for b in out["best"]])
+        cfgs = [ls.configs[b[2]] for b in out["best"]]
+        for b, c in zip(out["best"], cfgs):
+            design.append({"configuration": c.name, "prob": c.prob,
+                           "beta": float(np.linalg.norm(b[1])), "u": b[1].tolist()})
+        if hasattr(ls, "nominal"):
+            dps = scenarios_from_normals(u, np.array([c.failing for c in cfgs]),
+                                         np.array([c.ramp for c in cfgs]), ls.dist, ls.nominal)
+    if nf == out["samples"] and out["levels"] and out["levels"][0]["failures"] == out["per"]:
+        # every scenario failed, those drawn from the distribution itself included: the
+        # plain-sampling answer (the weights of an all-failing sample only add noise)
+        n_all = out["per"] + out["samples"]
+        est, se = 1.0, 0.0
+        lo, hi = 1.0 - clopper_pearson_upper(0, n_all, 1 - (1 - confidence) / 2), 1.0
+        message = (f"every one of the first {out['per']} scenarios and of the "
+                   f"{out['samples']} after them failed: P ~ 1")
+    return ReliabilityResult(estimate=est, interval=(float(lo), float(hi)),
+                             confidence=confidence, std_error=se,
+                             rel_std_error=se / est if est > 0 else math.inf,
+                             runs=int(ls.runs - start), method="cross-entropy", n_failures=nf,
+                             design_points=dps, design=design, history=out["history"],
+                             message=message)
 
 
 def _discrete(ls, v):
@@ -840,7 +1109,8 @@ def _plain(ls, rng, n_per, confidence):
 
 
 def failure_probability(requirement, distribution: ScenarioDistribution | None = None,
-                        controller="smftc", *, method: str = "subset", budget: int = 10_000,
+                        controller="smftc", *, method: str = DEFAULT_METHOD,
+                        budget: int = 10_000,
                         confidence: float = 0.95, t_final: float = 30.0, dt: float = 1e-3,
                         dtype="float32", seed: int = 0, nominal: RobotParams | None = None,
                         chunk_size: int = 256) -> ReliabilityResult:
@@ -851,8 +1121,8 @@ def failure_probability(requirement, distribution: ScenarioDistribution | None =
         :class:`~spacejax.requirements.Requirement`, or a list of them (failure: any fails).
       distribution: a :class:`~spacejax.ScenarioDistribution` (default: the sweep's).
       controller: a controller object or a name of ``spacejax.sweep.CONTROLLERS``.
-      method: ``"subset"`` (the default: subset simulation), ``"form-is"`` (gradients),
-        ``"cross-entropy"`` or ``"mc"`` (see the module).
+      method: ``"cross-entropy"`` (the default), ``"subset"`` (subset simulation),
+        ``"form-is"`` (gradients) or ``"mc"`` (see the module).
       budget: rollouts to spend, searches included (a gradient costs 25).
       confidence: of the interval.
       t_final, dt, dtype, nominal, chunk_size: as in :func:`spacejax.sweep.run_sweep`.

@@ -90,9 +90,27 @@ def test_two_failure_regions_are_both_found():
     assert r.estimate > 0.75 * p  # not the half a single design point would give
 
 
-def test_same_seed_same_bits():
-    a = R.estimate(Linear(ONE, {0: (3.0, A)}), method="subset", budget=3_000, seed=7)
-    b = R.estimate(Linear(ONE, {0: (3.0, A)}), method="subset", budget=3_000, seed=7)
+def test_cross_entropy_finds_both_failure_regions():
+    """The same two regions without gradients: the proposal keeps a Gaussian per set of
+    failing joints and a probability per configuration, and reports the most likely
+    failing sample of each."""
+    dist = sj.ScenarioDistribution(p_fail=(0.0, 1.0, 0.0), p_joint1=0.5, p_ramp=0.0)
+    b1, b2 = 3.2, 3.4
+    a2 = np.zeros(R.D)
+    a2[[1, 9]] = (-1.0, 1.0)
+    p = 0.5 * _phi_tail(b1) + 0.5 * _phi_tail(b2)
+    r = R.estimate(Linear(dist, {0: (b1, A), 1: (b2, a2)}), method="cross-entropy",
+                   budget=20_000, seed=3)
+    assert sorted(d["configuration"] for d in r.design[1:]) == ["joint 1 step", "joint 2 step"]
+    assert min(r.design[0]["q"]) > 0.2  # both configurations keep their share of the samples
+    assert r.interval[0] <= p <= r.interval[1]
+    assert r.estimate > 0.75 * p
+
+
+@pytest.mark.parametrize("method", ["subset", "cross-entropy"])
+def test_same_seed_same_bits(method):
+    a = R.estimate(Linear(ONE, {0: (3.0, A)}), method=method, budget=3_000, seed=7)
+    b = R.estimate(Linear(ONE, {0: (3.0, A)}), method=method, budget=3_000, seed=7)
     assert a.to_dict() == b.to_dict()
 
 
@@ -109,6 +127,32 @@ class Corner:
         return self.b - np.minimum(-u[:, 0], -u[:, 5])
 
 
+class Series:
+    """g(u) = b - max(-u_0, -u_5): failure when either coordinate is deep (a series system:
+    two lobes in one configuration, where one Gaussian fits neither); P = 1 - (1 - Phi(-b))^2."""
+
+    def __init__(self, b):
+        self.dist, self.configs, self.runs, self.b = ONE, R.configurations(ONE), 0, b
+
+    def value(self, u, cfg):
+        self.runs += len(u)
+        u = np.asarray(u)
+        return self.b - np.maximum(-u[:, 0], -u[:, 5])
+
+
+def test_cross_entropy_fits_one_component_per_lobe():
+    """Two lobes in one configuration: the proposal becomes a two-Gaussian mixture, one
+    component on each lobe, and the estimate holds P."""
+    b = 3.5
+    p = 1 - (1 - _phi_tail(b)) ** 2
+    r = R.estimate(Series(b), method="cross-entropy", budget=10_000, seed=0)
+    comps = r.design[0]["proposal"][0]["components"]
+    assert len(comps) == 2, comps
+    deep = sorted((int(np.argmin(c["mu"])), min(c["mu"])) for c in comps)
+    assert [d[0] for d in deep] == [0, 5] and all(d[1] < -b for d in deep), deep
+    assert r.interval[0] <= p <= r.interval[1] and r.rel_std_error < 0.05
+
+
 @pytest.mark.parametrize("beta", [3.09, 3.72, 4.26])  # P = 1e-3, 1e-4, 1e-5
 def test_subset_spends_the_whole_budget(beta):
     """The levels are planned so that the budget is spent, whatever the number of levels
@@ -119,26 +163,32 @@ def test_subset_spends_the_whole_budget(beta):
     assert r.design[0]["levels"] >= 2, r.design  # P <= 1e-3: at least two levels at p0 = 0.1
 
 
+@pytest.mark.parametrize("method", ["subset", "cross-entropy"])
 @pytest.mark.parametrize("name, make, p", [
     ("linear", lambda: Linear(ONE, {0: (3.5, A)}), _phi_tail(3.5)),
     ("corner", lambda: Corner(2.0), _phi_tail(2.0) ** 2),
 ])
-def test_subset_standard_error_is_the_spread_over_seeds_and_its_interval_covers(name, make, p):
-    """Over 100 seeds: the median of the estimator's own relative standard error is the
-    relative spread of its estimates (within 25 %: about 3 standard errors of a spread
+def test_standard_error_is_the_spread_over_seeds_and_its_interval_covers(method, name, make, p):
+    """Over 100 seeds: the estimator's own standard error, root-mean-squared over the seeds,
+    is the spread of its estimates (within 25 %: about 3 standard errors of a spread
     measured on 100 draws), and its 95 % intervals hold the true P at least 88 times (3
-    binomial standard deviations below 95)."""
-    runs = [R.estimate(make(), method="subset", budget=3000, seed=s) for s in range(100)]
+    binomial standard deviations below 95). The root mean square is the comparison: an
+    estimate unbiased given its adapted levels or proposal has a mean squared error equal
+    to the mean of its conditional variances, and where the standard error varies from seed
+    to seed (the cross-entropy proposals do) its median lies below that (cross-entropy on
+    the linear case: median 0.037, root mean square 0.042, spread 0.046)."""
+    runs = [R.estimate(make(), method=method, budget=3000, seed=s) for s in range(100)]
     est = np.array([r.estimate for r in runs])
     spread = est.std(ddof=1) / p
-    own = np.median([r.rel_std_error for r in runs])
+    own = np.sqrt(np.mean([(r.rel_std_error * r.estimate) ** 2 for r in runs])) / p
     assert 0.8 <= own / spread <= 1.25, (own, spread)
     covered = sum(r.interval[0] <= p <= r.interval[1] for r in runs)
     assert covered >= 88, covered
 
 
-def test_no_failure_gives_an_upper_bound_not_zero():
-    r = R.estimate(Linear(ONE, {}), method="subset", budget=2_000, seed=0)
+@pytest.mark.parametrize("method", ["subset", "cross-entropy"])
+def test_no_failure_gives_an_upper_bound_not_zero(method):
+    r = R.estimate(Linear(ONE, {}), method=method, budget=2_000, seed=0)
     assert r.estimate == 0 and r.n_failures == 0
     assert 0 < r.interval[1] < 0.01 and "P <" in r.message
 

@@ -22,19 +22,21 @@ OUTPUTS = ("reliability.json", "convergence.png", "design_point.png")
 
 
 def _parser():
-    from ..reliability import METHODS
+    from ..reliability import DEFAULT_METHOD, METHODS
     from ..sweep import CONTROLLERS
     from .sweep import add_distribution_arguments
 
     p = Parser(prog=PROG, description="Failure probability of --require over the scenario "
-                                      "distribution, by subset simulation (default), "
-                                      "gradient-refined importance sampling, cross-entropy "
-                                      "or plain Monte Carlo.")
+                                      "distribution, by the cross-entropy method with "
+                                      "importance sampling (default), subset simulation, "
+                                      "gradient-refined importance sampling or plain Monte "
+                                      "Carlo.")
     p.add_argument("--require", action="append", required=True, metavar="EXPR",
                    help="requirement, e.g. max_tau<=560 (repeatable: failure if any fails)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--force", action="store_true", help="overwrite this command's outputs")
-    p.add_argument("--method", choices=METHODS, default="subset")
+    p.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
+                   help=f"estimator (default {DEFAULT_METHOD})")
     p.add_argument("--budget", type=int, default=10_000, help="rollouts to spend (default 10000)")
     p.add_argument("--confidence", type=float, default=0.95)
     p.add_argument("--seed", type=int, default=0, help="the estimator's random numbers")
@@ -95,7 +97,8 @@ def _convergence_figure(res, path):
                         label="plain Monte Carlo, 95 % band at this P")
         ax.axhline(p, color="k", lw=0.8)
     ax.set_xscale("log")
-    ax.set_yscale("log")
+    if (est > 0).any():  # else nothing failed: a log axis would have nothing to show
+        ax.set_yscale("log")
     ax.set_xlabel("runs spent")
     ax.set_ylabel("P(fail)")
     ax.set_title(f"estimate {p:.3g}, {res.confidence:g} interval "
@@ -157,6 +160,8 @@ def main(argv=None) -> int:
                                    f"{a.out}/reliability.json"), file=sys.stderr)
             return 2
         lo, hi = res.interval
+        if res.message:  # e.g. the levels stopped short of the failure region
+            print(f"{PROG}: note: {res.message}", file=sys.stderr)
         print(f"P(fail) = {res.estimate:.3g}, {a.confidence:g} interval [{lo:.3g}, {hi:.3g}], "
               f"relative standard error {100 * res.rel_std_error:.0f} %, {res.runs} runs "
               f"({res.method})")
