@@ -226,6 +226,7 @@ def test_configurations_sum_to_one_and_the_standard_space_gives_the_distribution
     (["--require", "max_tau<=300", "--budget", "10"], "--budget"),
     (["--require", "max_tau<=300", "--confidence", "1.5"], "--confidence"),
     (["--require", "max_tau=<300"], "operator"),
+    (["--require", "max_tau<=300", "--lam-bounds", "2,1"], "--lam-bounds"),
 ])
 def test_reliability_cli_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, what):
     out = tmp_path / "r"
@@ -233,6 +234,31 @@ def test_reliability_cli_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and what in err[0], err
     assert not out.exists()
+
+
+def test_reliability_cli_takes_the_gains_files_projection_bounds(tmp_path):
+    """The controller is the sweep's for the same gains file: with the bounds it was tuned
+    with (its controller.lam_bounds), unless --lam-bounds says otherwise."""
+    import argparse
+    import json
+
+    from spacejax.cli import reliability as rel_cli
+    from spacejax.cli.sweep import _lam_bounds
+    from spacejax.io import read_gains_document
+
+    doc = read_gains_document("default")
+    doc["controller"] = {**doc.get("controller", {}), "lam_bounds": [0.05, 2.0]}
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(doc))
+    base = ["--require", "max_tau<=300", "--gains", str(path)]
+    for extra, want in (([], (0.05, 2.0)), (["--lam-bounds", "0.2,1.5"], (0.2, 1.5))):
+        a = rel_cli._parser().parse_args(base + ["--out", str(tmp_path / f"o{len(extra)}")]
+                                         + extra)
+        _, _, controller = rel_cli._check(a)
+        a.lock.release()
+        assert tuple(np.ravel(controller.lam_bounds)) == pytest.approx(want)
+        assert _lam_bounds(argparse.Namespace(lam_bounds=a.lam_bounds, controller="smftc",
+                                              gains=str(path))) == pytest.approx(want)
 
 
 @pytest.mark.slow

@@ -42,6 +42,9 @@ def _parser():
     p.add_argument("--seed", type=int, default=0, help="the estimator's random numbers")
     p.add_argument("--controller", default="smftc", choices=CONTROLLERS)
     p.add_argument("--gains", help="gains file (or 'default': the tuner's shipped gains)")
+    p.add_argument("--lam-bounds", default=None, metavar="LO,HI",
+                   help="projection bounds of lam_hat, as the sweep's (default: the --gains "
+                        "file's, as tuned, else 0.1,2)")
     p.add_argument("--t-final", type=float, default=30.0, help="horizon [s]")
     p.add_argument("--dt", type=float, default=1e-3, help="step [s]")
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
@@ -56,7 +59,7 @@ def _check(a):
     from ..requirements import parse_requirements
     from ..rollout import n_steps_for
     from ..sweep import make_controller
-    from .sweep import _distribution
+    from .sweep import _distribution, _lam_bounds
 
     reqs = parse_requirements(a.require)
     if a.budget < MIN_BUDGET[a.method]:
@@ -71,7 +74,9 @@ def _check(a):
             from None
     dist = _distribution(a)
     gains = load_gains(a.gains) if a.gains is not None else None
-    controller = make_controller(a.controller, gains)
+    # the bounds the gains were tuned with, as the sweep uses them (else the same gains
+    # file would give the sweep and this estimate two different controllers)
+    controller = make_controller(a.controller, gains, lam_bounds=_lam_bounds(a))
     a.lock = check_out(a.out, force=a.force, resume=False, lock=PROG)
     return reqs, dist, controller
 
