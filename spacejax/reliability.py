@@ -884,8 +884,11 @@ def _cross_entropy_result(ls, rng, budget, confidence, start) -> ReliabilityResu
     est, se, nf = out["estimate"], out["se"], out["failures"]
     message = ""
     if not out["reached"]:
+        last = out["levels"][-1]["level"] if out["levels"] else math.nan
         message = (f"the cross-entropy levels did not reach the failure region in "
-                   f"{len(out['levels'])} levels (last level g <= {out['levels'][-1]['level']:.3g})"
+                   f"{len(out['levels'])} levels (last level g <= {last:.3g}):"
+                   f" the estimate may be far off (measured: 0.5-3x on a margin that jumps, "
+                   f"docs/reliability.md); method 'subset' does not depend on reaching it"
                    if out["levels"] else "the budget left no cross-entropy level")
     up = clopper_pearson_upper(0, max(out["plain"], 1), confidence)
     lo, hi, message = _sampling_interval(est, se, nf, up, confidence, message)
