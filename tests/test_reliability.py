@@ -118,26 +118,22 @@ class Corner:
     """g(u) = b - min(-u_0, -u_5): failure needs both coordinates deep (a parallel system,
     not a half-space: FORM is not exact); P = Phi(-b)^2."""
 
+    combine = staticmethod(np.minimum)
+
     def __init__(self, b):
         self.dist, self.configs, self.runs, self.b = ONE, R.configurations(ONE), 0, b
 
     def value(self, u, cfg):
         self.runs += len(u)
         u = np.asarray(u)
-        return self.b - np.minimum(-u[:, 0], -u[:, 5])
+        return self.b - self.combine(-u[:, 0], -u[:, 5])
 
 
-class Series:
+class Series(Corner):
     """g(u) = b - max(-u_0, -u_5): failure when either coordinate is deep (a series system:
     two lobes in one configuration, where one Gaussian fits neither); P = 1 - (1 - Phi(-b))^2."""
 
-    def __init__(self, b):
-        self.dist, self.configs, self.runs, self.b = ONE, R.configurations(ONE), 0, b
-
-    def value(self, u, cfg):
-        self.runs += len(u)
-        u = np.asarray(u)
-        return self.b - np.maximum(-u[:, 0], -u[:, 5])
+    combine = staticmethod(np.maximum)
 
 
 def test_cross_entropy_fits_one_component_per_lobe():
