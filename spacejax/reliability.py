@@ -25,12 +25,14 @@ failure of the sweep.
 
 * ``"cross-entropy"`` (the default; no gradients): the cross-entropy method (Rubinstein;
   Kurtz & Song 2013) fits a proposal over the whole input in levels: a probability per
-  configuration and, per set of failing joints, a Gaussian ``N(mu, Sigma)`` in the
-  standard space, moved and shaped only in the coordinates that stand out of their noise.
-  A tenth of the budget per level (elite fraction 0.1) until 0.1 of a level fails; the rest
-  is importance sampling from ``0.9 proposal + 0.1 distribution`` (weights at most 10),
-  with the normal interval of its standard error. Measured the most accurate of the four
-  at 10^4 runs (docs/reliability.md).
+  configuration and, per set of failing joints, a mixture of up to two Gaussians
+  ``N(mu, Sigma)`` in the standard space, moved and shaped only in the coordinates that
+  stand out of their noise. A tenth of the budget per level (elite fraction 0.1) until 0.1
+  of a level fails; the rest is importance sampling from ``0.9 proposal + 0.1
+  distribution`` (weights at most 10), with the normal interval of its standard error.
+  Measured the most accurate of the four at 10^4 runs on tails that deepen gradually; on
+  a margin that jumps its levels stop short and the result's message says so: use
+  ``"subset"`` there (docs/reliability.md, case C).
 * ``"subset"`` (no gradients): subset simulation (Au & Beck 2001) in the full standard
   space, the discrete inputs included as four more normals: nested levels of conditional
   failure, each sampled by chains of preconditioned Crank-Nicolson moves; the levels are
