@@ -30,6 +30,11 @@ import numpy as np
 CASES = ("max_tau<=560", "rms_post<=0.45")
 DIST = dict(onset_min=1.0, onset_max=3.0)
 T_FINAL = 6.0
+#: case C: the shipped gains' success rule on the sweep's default distribution (both
+#: requirements, failing when either fails), the brute force of ``--brute-c``
+CASE_C = "status==ok; rms_last<0.01"
+SETUPS = {case: {"dist": DIST, "t_final": T_FINAL, "gains": None} for case in CASES}
+SETUPS[CASE_C] = {"dist": {}, "t_final": 30.0, "gains": "default"}
 
 
 def brute_force(folder: str, cases, indicators: dict | None = None) -> dict:
@@ -53,9 +58,11 @@ def brute_force(folder: str, cases, indicators: dict | None = None) -> dict:
     m = Metrics(*[np.concatenate([getattr(p, k) for p in parts]) for k in Metrics._fields])
     n = len(m.status)
     for text in cases:
-        r = parse_requirement(text)
-        margin = margin_of_metrics(r, m, np)
-        fails = np.asarray(margin < 0 if r.op in ("<=", ">=") else margin <= 0)
+        fails = np.zeros(n, bool)
+        for part in text.split(";"):  # several requirements: failing when any fails
+            r = parse_requirement(part.strip())
+            margin = margin_of_metrics(r, m, np)
+            fails |= np.asarray(margin < 0 if r.op in ("<=", ">=") else margin <= 0)
         if indicators is not None:
             indicators[text] = fails
         k = int(np.sum(fails))
@@ -69,6 +76,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.reliability_validation")
     p.add_argument("--brute", required=True,
                    help="folder of a plain sweep (several, of other --seed: joined by commas)")
+    p.add_argument("--brute-c", metavar="FOLDER",
+                   help="the brute force of case C (a sweep of --gains default on the "
+                        "default distribution, 30 s): runs case C too")
+    p.add_argument("--cases", default=None,
+                   help="which cases to run, by letter: A, B, C (default: A,B, and C with "
+                        "--brute-c)")
     p.add_argument("--out", required=True)
     p.add_argument("--budget", type=int, default=10_000)
     p.add_argument("--seeds", type=int, default=10)
@@ -95,6 +108,11 @@ def main(argv=None) -> int:
         bad = f"--seeds-other {a.seeds_other} is invalid: 0 or more seeds"
     elif a.keep and not os.path.isfile(a.keep):
         bad = f"--keep {a.keep} is invalid: no such file (an earlier --out of this script)"
+    letters = (a.cases or ("A,B,C" if a.brute_c else "A,B")).split(",")
+    if bad is None and not set(letters) <= {"A", "B", "C"}:
+        bad = f"--cases {a.cases} is invalid: letters among A, B, C joined by commas"
+    elif bad is None and "C" in letters and not a.brute_c:
+        bad = "--cases C needs --brute-c FOLDER (its brute force)"
     if bad:
         print(f"{p.prog}: {bad}", file=sys.stderr)
         return 2
@@ -103,6 +121,8 @@ def main(argv=None) -> int:
         with open(a.out) as fh:
             doc = json.load(fh)
         doc["brute_force"] = brute_force(a.brute, CASES, flags)
+        if a.brute_c:
+            doc["brute_force"].update(brute_force(a.brute_c, [CASE_C], flags))
         doc = summarise(doc, flags)
         with open(a.out, "w") as fh:
             json.dump(doc, fh, indent=1)
@@ -116,25 +136,39 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_enable_x64", True)
     import spacejax as sj
+    from spacejax.io import load_gains, read_gains_document
     from spacejax.reliability import failure_probability
+    from spacejax.sweep import make_controller
 
+    cases = [{"A": CASES[0], "B": CASES[1], "C": CASE_C}[x] for x in letters]
     methods = a.methods.split(",")
-    planned = {(m, a.first_seed + s) for i, m in enumerate(methods)
+    planned = {(c, m, a.first_seed + s) for c in cases for i, m in enumerate(methods)
                for s in range(a.seeds if i == 0 else a.seeds_other)}
     kept = []
     if a.keep:
         with open(a.keep) as fh:
-            kept = [r for r in json.load(fh)["runs"] if (r["method"], r["seed"]) not in planned]
+            kept = [r for r in json.load(fh)["runs"]
+                    if (r["case"], r["method"], r["seed"]) not in planned]
     doc = {"t_final": T_FINAL, "distribution": DIST, "budget": a.budget,
-           "brute_force": brute_force(a.brute, CASES, flags), "runs": list(kept)}
-    dist = sj.ScenarioDistribution(**DIST)
-    for case in CASES:
+           "setups": SETUPS, "brute_force": brute_force(a.brute, CASES, flags),
+           "runs": list(kept)}
+    if a.brute_c:
+        doc["brute_force"].update(brute_force(a.brute_c, [CASE_C], flags))
+    for case in cases:
+        setup = SETUPS[case]
+        dist = sj.ScenarioDistribution(**setup["dist"])
+        if setup["gains"] is None:
+            ctrl = "smftc"
+        else:  # the gains file's projection bounds, as the sweep's --gains applies them
+            lb = (read_gains_document(setup["gains"]).get("controller") or {}).get("lam_bounds")
+            ctrl = make_controller("smftc", load_gains(setup["gains"]), lam_bounds=lb)
+        reqs = [x.strip() for x in case.split(";")]
         for mi, method in enumerate(methods):
             for seed in range(a.first_seed, a.first_seed + (a.seeds if mi == 0
                                                              else a.seeds_other)):
                 t0 = time.perf_counter()
-                r = failure_probability(case, dist, "smftc", method=method, budget=a.budget,
-                                        t_final=T_FINAL, seed=seed)
+                r = failure_probability(reqs, dist, ctrl, method=method, budget=a.budget,
+                                        t_final=setup["t_final"], seed=seed)
                 row = {"case": case, "method": method, "seed": seed, "estimate": r.estimate,
                        "interval": list(r.interval), "rel_std_error": r.rel_std_error,
                        "runs": r.runs, "n_failures": r.n_failures, "wall_s":

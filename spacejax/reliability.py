@@ -30,9 +30,11 @@ failure of the sweep.
   stand out of their noise. A tenth of the budget per level (elite fraction 0.1) until 0.1
   of a level fails; the rest is importance sampling from ``0.9 proposal + 0.1
   distribution`` (weights at most 10), with the normal interval of its standard error.
-  Measured the most accurate of the four at 10^4 runs on tails that deepen gradually; on
-  a margin that jumps its levels stop short and the result's message says so: use
-  ``"subset"`` there (docs/reliability.md, case C).
+  Measured the most accurate of the four at 10^4 runs on tails that deepen gradually. On
+  a margin that jumps its levels come down too slowly (case C of docs/reliability.md):
+  when P(g <= level) at the third level is above ``0.1 x 0.4^2`` (about 1e-3 where the
+  proposal follows the tail), the rest of the budget goes to subset simulation, and the
+  result's ``method`` ("cross-entropy, then subset") and message say so.
 * ``"subset"`` (no gradients): subset simulation (Au & Beck 2001) in the full standard
   space, the discrete inputs included as four more normals: nested levels of conditional
   failure, each sampled by chains of preconditioned Crank-Nicolson moves; the levels are
@@ -506,6 +508,20 @@ def _cross_entropy(ls: LimitState, rng, per_level: int, levels: int = 8, rho: fl
     return mu, reached, near, g_near, b_near
 
 
+def _too_slow(levels, rho, check_level=3, drop=0.4) -> bool:
+    """Whether the cross-entropy levels come down too slowly to reach the failure region:
+    at level ``check_level`` (not yet at 0) the estimated P(g <= level) is above
+    ``rho drop^(check_level - 1)``, i.e. it came down by less than ``drop`` per level
+    after the first, where a proposal that follows the tail gives about ``rho``. Measured
+    (docs/reliability.md, five seeds each): at level 3, P(g <= level) was 0.0031-0.0042
+    on case A, 0.0062-0.013 on B, and 0.023-0.051 on case C, whose margin jumps and whose
+    levels never reached."""
+    if len(levels) < check_level:
+        return False
+    lv = levels[check_level - 1]
+    return lv["level"] > 0.0 and lv["p_level"] > rho * drop ** (check_level - 1)
+
+
 def _log_phi(u):
     return -0.5 * np.einsum("ij,ij->i", u, u) - 0.5 * u.shape[1] * math.log(2 * math.pi)
 
@@ -601,7 +617,7 @@ def _fit_mixture(u, w, sigma_min: float, full: bool, components: int):
 
 def _adaptive_cross_entropy(ls: LimitState, rng, budget: int, rho: float = 0.1,
                             max_levels: int = 6, smooth: float = 0.7, sigma_min: float = 0.5,
-                            full: bool = True, components: int = 2):
+                            full: bool = True, components: int = 2, check_level: int = 3):
     """The cross-entropy method (Rubinstein; Kurtz & Song 2013) over the whole input:
     the proposal is a categorical ``q`` over the configurations times, per set of failing
     joints, a mixture of up to ``components`` Gaussians ``N(mu, Sigma)`` in the standard
@@ -614,8 +630,10 @@ def _adaptive_cross_entropy(ls: LimitState, rng, budget: int, rho: float = 0.1,
     (not lower twice in a row) or after ``max_levels``. The rest of the budget is
     importance sampling from the defensive mixture ``0.9 q N(mu, Sigma) + 0.1 p N(0, I)``
     (p the configurations' probabilities), whose weight p phi / mixture is at most 10.
+    Where the levels come down too slowly (:func:`_too_slow` at level ``check_level``),
+    it stops there and returns only levels, reached, ``slow=True`` and the runs spent.
 
-    Returns a dict: estimate, se, failures, history, levels, reached, the fitted proposal,
+    Returns a dict: estimate, se, failures, history, levels, reached, slow, the fitted proposal,
     the most likely failing sample per set of failing joints (highest p(c) phi(u); the
     most likely first) and the
     number of samples drawn from the distribution itself (the first level and the
@@ -670,7 +688,12 @@ def _adaptive_cross_entropy(ls: LimitState, rng, budget: int, rho: float = 0.1,
         logw = np.log(probs[cfg]) + _log_phi(u) - log_q(u, cfg)
         level = max(float(np.quantile(g, rho)), 0.0)
         elite = g <= level
-        levels.append({"level": level, "failures": int((g < 0).sum())})
+        # P(g <= level) under the distribution, from this level's weighted samples: about
+        # rho^k at level k when the proposal follows the tail
+        p_level = float(np.mean(np.exp(logw) * elite))
+        levels.append({"level": level, "failures": int((g < 0).sum()), "p_level": p_level})
+        if _too_slow(levels, rho, check_level):
+            break
         # stalled: the level did not come down twice in a row (once can be noise); the rest
         # of the budget goes to the sampling
         stalled = len(levels) >= 3 and level >= levels[-2]["level"] >= levels[-3]["level"]
@@ -693,6 +716,8 @@ def _adaptive_cross_entropy(ls: LimitState, rng, budget: int, rho: float = 0.1,
             reached = True
             break
     spent = ls.runs - start
+    if _too_slow(levels, rho, check_level):
+        return {"levels": levels, "reached": False, "slow": True, "spent": spent}
     n = budget - spent
     defensive = rng.random(n) < _DEFENSIVE
     cfg = np.where(defensive, rng.choice(C, n, p=probs), rng.choice(C, n, p=q))
@@ -711,7 +736,7 @@ def _adaptive_cross_entropy(ls: LimitState, rng, budget: int, rho: float = 0.1,
         {"weight": pc, "mu": m.tolist(), "sigma": np.sqrt(np.diag(c)).tolist()}
         for pc, m, c, _ in mix[j]]} for j in range(G)]
     return {"estimate": est, "se": se, "failures": int((g < 0).sum()), "history": hist,
-            "levels": levels, "reached": reached, "q": q.tolist(), "proposal": proposal,
+            "levels": levels, "reached": reached, "slow": False, "q": q.tolist(), "proposal": proposal,
             "best": sorted(best.values(), key=lambda b: -b[0]),
             "plain": plain + int(defensive.sum()),
             "n_eff": float(w.sum() ** 2 / (w ** 2).sum()) if w.sum() > 0 else 0.0,
@@ -771,43 +796,7 @@ def estimate(ls: LimitState, *, method: str = DEFAULT_METHOD, budget: int = 10_0
     start = ls.runs
     C = len(ls.configs)
     if method == "subset":
-        out = _subset(ls, rng, budget)
-        est, se, nf, hist, levels, nearest = (out[k] for k in (
-            "estimate", "se", "failures", "history", "levels", "nearest"))
-        n_first = out["n_first"]
-        zc = _z(confidence)
-        msg = ""
-        if nf == 0:
-            from .signoff import clopper_pearson_upper
-
-            up = clopper_pearson_upper(0, n_first, confidence)
-            msg = (f"no scenario failed within the budget after {levels} levels: P < "
-                   f"{up:.3g} (the first level is plain sampling, at confidence "
-                   f"{confidence:g})")
-            lo, hi = 0.0, up
-        else:
-            # log-normal: the estimate is a product of the levels' fractions, skewed to the
-            # right; measured, this interval covers better than est +- z se, whose misses
-            # are nearly all low estimates (docs/reliability.md)
-            s_log = math.sqrt(math.log1p((se / est) ** 2))
-            lo, hi = est * math.exp(-zc * s_log), est * math.exp(zc * s_log)
-        design, dps = [{"levels": levels, "samples_per_level": out["samples_per_level"],
-                        "ancestors": out["ancestors"],
-                        "std_error_au_beck": float(out["se_au_beck"])}], None
-        if nearest is not None:
-            c = int(_discrete(ls, nearest[None, D:])[0])
-            design[0].update(configuration=ls.configs[c].name, beta=float(np.linalg.norm(
-                nearest)), u=nearest[:D].tolist())
-            if hasattr(ls, "nominal"):
-                dps = scenarios_from_normals(nearest[None, :D], ls.configs[c].failing,
-                                             ls.configs[c].ramp, ls.dist, ls.nominal)
-        if est >= 1.0 - 1e-12 and levels == 0 and nf == n_first:
-            msg = f"every one of the first {n_first} scenarios failed: P ~ 1"
-        return ReliabilityResult(estimate=float(est), interval=(float(lo), float(hi)),
-                                 confidence=confidence, std_error=float(se),
-                                 rel_std_error=float(se / est) if est > 0 else math.inf,
-                                 runs=int(ls.runs - start), method=method, n_failures=nf,
-                                 design_points=dps, design=design, history=hist, message=msg)
+        return _subset_result(ls, rng, budget, confidence, start)
     if method == "cross-entropy":
         return _cross_entropy_result(ls, rng, budget, confidence, start)
     design, centers, message = [], np.zeros((C, D)), ""
@@ -878,11 +867,80 @@ def _sampling_interval(est, se, nf, upper, confidence, message):
     return max(0.0, est - zc * se), est + zc * se, message
 
 
+def _subset_result(ls, rng, budget, confidence, start, method="subset", note="",
+                   extra=None) -> ReliabilityResult:
+    """:func:`estimate` by subset simulation with the budget left since ``start``
+    (``method``, ``note`` and ``extra`` design entries: as the cross-entropy method's
+    fallback reports them)."""
+    offset = ls.runs - start
+    out = _subset(ls, rng, budget - offset)
+    est, se, nf, hist, levels, nearest = (out[k] for k in (
+        "estimate", "se", "failures", "history", "levels", "nearest"))
+    hist = [(offset + n, p) for n, p in hist]
+    n_first = out["n_first"]
+    zc = _z(confidence)
+    msg = note
+    if out["flat"]:
+        msg = (f"{msg}; " if msg else "") + (
+            f"the margin is flat (most samples share one value, as a status margin's +-1 "
+            f"does): subset simulation made {levels} levels" +
+            (f", so the estimate is plain sampling of {n_first} runs" if levels == 0 else
+             ", and the last level's chains went on with the rest of the budget"))
+    if nf == 0:
+        from .signoff import clopper_pearson_upper
+
+        up = clopper_pearson_upper(0, n_first, confidence)
+        msg = (f"{note}; " if note else "") + (
+               f"no scenario failed within the budget after {levels} levels: P < "
+               f"{up:.3g} (the first level is plain sampling, at confidence "
+               f"{confidence:g})")
+        lo, hi = 0.0, up
+    else:
+        # log-normal: the estimate is a product of the levels' fractions, skewed to the
+        # right; measured, this interval covers better than est +- z se, whose misses
+        # are nearly all low estimates (docs/reliability.md)
+        s_log = math.sqrt(math.log1p((se / est) ** 2))
+        lo, hi = est * math.exp(-zc * s_log), est * math.exp(zc * s_log)
+        if levels == 0:  # plain sampling: the exact interval
+            from .signoff import clopper_pearson_upper
+
+            tail = 1 - (1 - confidence) / 2
+            lo = 1 - clopper_pearson_upper(n_first - nf, n_first, tail) if nf < n_first else lo
+            hi = clopper_pearson_upper(nf, n_first, tail)
+    design, dps = [{"levels": levels, "samples_per_level": out["samples_per_level"],
+                    "ancestors": out["ancestors"],
+                    "std_error_au_beck": float(out["se_au_beck"]), **(extra or {})}], None
+    if nearest is not None:
+        c = int(_discrete(ls, nearest[None, D:])[0])
+        design[0].update(configuration=ls.configs[c].name, beta=float(np.linalg.norm(
+            nearest)), u=nearest[:D].tolist())
+        if hasattr(ls, "nominal"):
+            dps = scenarios_from_normals(nearest[None, :D], ls.configs[c].failing,
+                                         ls.configs[c].ramp, ls.dist, ls.nominal)
+    if est >= 1.0 - 1e-12 and levels == 0 and nf == n_first:
+        msg = f"every one of the first {n_first} scenarios failed: P ~ 1"
+    return ReliabilityResult(estimate=float(est), interval=(float(lo), float(hi)),
+                             confidence=confidence, std_error=float(se),
+                             rel_std_error=float(se / est) if est > 0 else math.inf,
+                             runs=int(ls.runs - start), method=method, n_failures=nf,
+                             design_points=dps, design=design, history=hist, message=msg)
+
+
 def _cross_entropy_result(ls, rng, budget, confidence, start) -> ReliabilityResult:
     """:func:`estimate` for ``method="cross-entropy"``."""
     from .signoff import clopper_pearson_upper
 
     out = _adaptive_cross_entropy(ls, rng, budget)
+    if out["slow"]:
+        lv = out["levels"]
+        note = (f"the cross-entropy levels came down too slowly to reach the failure region "
+                f"(P(g <= level {len(lv)}) ~ {lv[-1]['p_level']:.2g}; a margin that jumps, "
+                f"docs/reliability.md): the other {budget - out['spent']} runs went to "
+                f"subset simulation")
+        return _subset_result(ls, rng, budget, confidence, start,
+                              method="cross-entropy, then subset", note=note,
+                              extra={"cross_entropy_levels": lv,
+                                     "cross_entropy_runs": out["spent"]})
     est, se, nf = out["estimate"], out["se"], out["failures"]
     message = ""
     if not out["reached"]:
@@ -1000,16 +1058,29 @@ def _subset(ls: LimitState, rng, budget: int, p0: float = 0.1, rho: float = 0.6,
         state["rho"] = rho
         return np.stack(us), np.stack(gs)
 
-    b_prev = None
+    b_prev, flat = None, False
     while True:
         n = len(g)
         n_seeds = max(1, int(round(p0 * n)))
         order = np.argsort(g, kind="stable")
         b = g[order[n_seeds - 1]]
-        steps = _plan_steps(g[order], n_seeds, budget - spent, p0) if b > 0 else 0
+        below = np.nonzero(g <= b)[0]
+        # ties: where more than half the samples share the level (a status margin, +-1,
+        # or a saturated one), the levels cannot come down; this level is the last
+        flat = b > 0 and len(below) > n / 2
+        steps = _plan_steps(g[order], n_seeds, budget - spent, p0) if b > 0 and not flat else 0
         if b <= 0 or steps < 2:
             left = budget - spent
-            if b <= 0 and chains is not None and left >= len(chains):
+            if flat and chains is None and left > 0:
+                # the first level is plain sampling: it goes on with what is left
+                xu = rng.standard_normal((left, W))
+                u = np.concatenate([u, xu])
+                g = np.concatenate([g, ls.value(xu[:, :D], _discrete(ls, xu[:, D:]))])
+                eve = np.concatenate([eve, n_first + np.arange(left)])
+                n_first += left
+                spent += left
+                sizes[-1] = len(g)
+            elif (b <= 0 or flat) and chains is not None and left >= len(chains):
                 # the last level came sooner than planned: its chains go on with what is left
                 more = left // len(chains) + 1
                 xu, xg = run_chains(u_last, chains[:, -1], b_prev, more)
@@ -1025,12 +1096,15 @@ def _subset(ls: LimitState, rng, budget: int, p0: float = 0.1, rho: float = 0.6,
                 cov2 += level_cov2(lambda c: c < 0, frac, len(g))
             hist.append((spent, prob))
             break
-        p_level = n_seeds / n
+        if len(below) > n_seeds:  # ties at b: the seeds are drawn among all of g <= b
+            sel = np.sort(rng.choice(below, n_seeds, replace=False))
+        else:
+            sel = order[:n_seeds]
+        p_level = len(below) / n
         prob *= p_level
         cov2 += level_cov2(lambda c, b=b: c <= b, p_level, n)
         hist.append((spent, prob))
         levels += 1
-        sel = order[:n_seeds]
         eve_seeds, b_prev = eve[sel], b
         us, gs = run_chains(u[sel], g[sel], b, steps)
         spent += n_seeds * (steps - 1)
@@ -1051,7 +1125,7 @@ def _subset(ls: LimitState, rng, budget: int, p0: float = 0.1, rho: float = 0.6,
         nearest = u[fails[np.argmin(np.linalg.norm(u[fails], axis=1))]]
     return {"estimate": prob, "se": se, "se_au_beck": se_ab, "failures": int(fail.sum()),
             "history": hist, "runs": spent, "levels": levels, "nearest": nearest,
-            "n_first": n_first, "samples_per_level": sizes,
+            "n_first": n_first, "samples_per_level": sizes, "flat": bool(flat),
             "ancestors": int(len(np.unique(eve[fail])))}
 
 

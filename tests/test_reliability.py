@@ -149,6 +149,74 @@ def test_cross_entropy_fits_one_component_per_lobe():
     assert r.interval[0] <= p <= r.interval[1] and r.rel_std_error < 0.05
 
 
+class AnyOf(Corner):
+    """g(u) = b - max_i u_i over all 24 coordinates: a series system of 24 lobes, which no
+    Gaussian (nor a mixture of two) follows; P = 1 - (1 - Phi(-b))^24."""
+
+    def value(self, u, cfg):
+        self.runs += len(u)
+        return self.b - np.asarray(u).max(axis=1)
+
+
+def test_too_slow_separates_the_measured_cases():
+    """The switch rule on the level records measured on the simulator's cases
+    (docs/reliability.md, P(g <= level) per level): A and B come down about tenfold per
+    level and go on; C, whose margin jumps, does not, and switches; a level at 0 never
+    switches."""
+    lv = lambda *ps: [{"level": 0.5, "p_level": p} for p in ps]
+    assert not R._too_slow(lv(0.1, 0.019, 0.0042), 0.1)  # A, seed 4's third level
+    assert not R._too_slow(lv(0.1, 0.025, 0.013), 0.1)  # B, seed 3
+    assert R._too_slow(lv(0.1, 0.041, 0.023), 0.1)  # C, seed 1
+    assert R._too_slow(lv(0.1, 0.067, 0.051), 0.1)  # C, seed 0
+    assert not R._too_slow(lv(0.1, 0.067), 0.1)  # not yet at the third level
+    assert not R._too_slow(lv(0.1, 0.067)[:2] + [{"level": 0.0, "p_level": 0.05}], 0.1)
+
+
+def test_slow_cross_entropy_levels_go_on_as_subset_simulation():
+    """Where the cross-entropy levels come down too slowly (24 lobes), the default method
+    spends the rest of the budget on subset simulation and says so; over 20 seeds (19
+    switched, measured) its intervals hold P and the spread is the one it reports. The
+    cross-entropy levels alone, without the switch: spread 0.24 over 10 seeds, every run
+    short of the region (measured when the switch was added)."""
+    b = 3.5
+    p = 1 - (1 - _phi_tail(b)) ** R.D
+    runs = [R.estimate(AnyOf(b), budget=10_000, seed=s) for s in range(20)]
+    switched = [r for r in runs if r.method == "cross-entropy, then subset"]
+    assert len(switched) >= 15, [r.method for r in runs]
+    for r in switched:
+        assert "subset simulation" in r.message and r.design[0]["cross_entropy_runs"] == 3000
+        assert 9900 <= r.runs <= 10_000, r.runs
+    est = np.array([r.estimate for r in runs]) / p
+    covered = sum(r.interval[0] <= p <= r.interval[1] for r in runs)
+    assert covered >= 17, covered
+    assert abs(est.mean() - 1) < 3 * est.std(ddof=1) / math.sqrt(len(est)) + 0.02, est
+    assert est.std(ddof=1) < 0.2, est
+
+
+class Flat(Corner):
+    """g = -1 where u_0 > b, else +1: a status margin (``status==ok``), with no distance to
+    follow; P = Phi(-b)."""
+
+    def value(self, u, cfg):
+        self.runs += len(u)
+        return np.where(np.asarray(u)[:, 0] > self.b, -1.0, 1.0)
+
+
+@pytest.mark.parametrize("method", ["subset", "cross-entropy"])
+def test_a_flat_margin_gives_plain_sampling_not_a_vanishing_estimate(method):
+    """Ties: with the margin +-1 every level's p0 quantile is +1, shared by all samples.
+    Subset simulation used to count each such level as a factor p0 = 0.1 and returned 1e-20
+    for P = 6e-3; now it sees that the margin is flat, spends the budget on plain sampling
+    (with the exact interval) and says so. The default switches to it (its levels cannot
+    come down either)."""
+    b = 2.5
+    p = _phi_tail(b)
+    runs = [R.estimate(Flat(b), method=method, budget=10_000, seed=s) for s in range(10)]
+    for r in runs:
+        assert "the margin is flat" in r.message and 0.3 < r.estimate / p < 3, (r.estimate, p)
+    assert sum(r.interval[0] <= p <= r.interval[1] for r in runs) >= 8
+
+
 @pytest.mark.parametrize("beta", [3.09, 3.72, 4.26])  # P = 1e-3, 1e-4, 1e-5
 def test_subset_spends_the_whole_budget(beta):
     """The levels are planned so that the budget is spent, whatever the number of levels
