@@ -13,7 +13,9 @@ the JSON holds the brute-force count with its exact 95 % interval, every estimat
 interval, the spread and the coverage of the estimator's own intervals, and plain Monte
 Carlo at the default method's median runs (the brute force cut into disjoint batches).
 ``--methods cross-entropy --keep OLD.json`` re-runs the default only and keeps the other methods'
-runs from an earlier output.
+runs from an earlier output. ``--brute-c FOLDER`` adds case C (the shipped gains' success
+rule on the sweep's default distribution, 30 s), whose brute force is a sweep of
+``--gains default``; ``--cases C`` runs it alone.
 """
 
 from __future__ import annotations
@@ -173,11 +175,14 @@ def main(argv=None) -> int:
                        "interval": list(r.interval), "rel_std_error": r.rel_std_error,
                        "runs": r.runs, "n_failures": r.n_failures, "wall_s":
                        time.perf_counter() - t0, "message": r.message}
-                if method == "cross-entropy":
+                row["method_used"] = r.method  # "cross-entropy, then subset" where it switched
+                if r.method == "cross-entropy":
                     d = r.design[0]
                     row.update(levels=len(d["levels"]), reached=d["reached"],
                                n_eff=d["n_eff"], q=d["q"])
-                if method == "subset":
+                if r.method == "cross-entropy, then subset":
+                    row["cross_entropy_levels"] = r.design[0]["cross_entropy_levels"]
+                if r.method in ("subset", "cross-entropy, then subset"):
                     d = r.design[0]
                     row.update(levels=d["levels"], samples_per_level=d["samples_per_level"],
                                ancestors=d["ancestors"], rel_std_error_au_beck=(

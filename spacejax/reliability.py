@@ -513,9 +513,9 @@ def _too_slow(levels, rho, check_level=3, drop=0.4) -> bool:
     at level ``check_level`` (not yet at 0) the estimated P(g <= level) is above
     ``rho drop^(check_level - 1)``, i.e. it came down by less than ``drop`` per level
     after the first, where a proposal that follows the tail gives about ``rho``. Measured
-    (docs/reliability.md, five seeds each): at level 3, P(g <= level) was 0.0031-0.0042
-    on case A, 0.0062-0.013 on B, and 0.023-0.051 on case C, whose margin jumps and whose
-    levels never reached."""
+    (docs/reliability.md): at level 3, P(g <= level) was 0.0031-0.0042 on case A and
+    0.0062-0.013 on B (seeds 0-4), 0.021-0.051 on case C (seeds 0-9), whose margin jumps
+    and whose levels never reached."""
     if len(levels) < check_level:
         return False
     lv = levels[check_level - 1]

@@ -168,6 +168,7 @@ def test_too_slow_separates_the_measured_cases():
     assert not R._too_slow(lv(0.1, 0.025, 0.013), 0.1)  # B, seed 3
     assert R._too_slow(lv(0.1, 0.041, 0.023), 0.1)  # C, seed 1
     assert R._too_slow(lv(0.1, 0.067, 0.051), 0.1)  # C, seed 0
+    assert R._too_slow(lv(0.1, 0.043, 0.021), 0.1)  # C, seed 8: the closest to the bound
     assert not R._too_slow(lv(0.1, 0.067), 0.1)  # not yet at the third level
     assert not R._too_slow(lv(0.1, 0.067)[:2] + [{"level": 0.0, "p_level": 0.05}], 0.1)
 
@@ -205,8 +206,8 @@ class Flat(Corner):
 @pytest.mark.parametrize("method", ["subset", "cross-entropy"])
 def test_a_flat_margin_gives_plain_sampling_not_a_vanishing_estimate(method):
     """Ties: with the margin +-1 every level's p0 quantile is +1, shared by all samples.
-    Subset simulation used to count each such level as a factor p0 = 0.1 and returned 1e-20
-    for P = 6e-3; now it sees that the margin is flat, spends the budget on plain sampling
+    Subset simulation used to count each such level as a factor p0 = 0.1 and returned about
+    1e-4 for P = 6.2e-3 (and 1e-28 for 2.3e-4 at b = 3.5); now it sees that the margin is flat, spends the budget on plain sampling
     (with the exact interval) and says so. The default switches to it (its levels cannot
     come down either)."""
     b = 2.5
