@@ -736,7 +736,8 @@ def _adaptive_cross_entropy(ls: LimitState, rng, budget: int, rho: float = 0.1,
         {"weight": pc, "mu": m.tolist(), "sigma": np.sqrt(np.diag(c)).tolist()}
         for pc, m, c, _ in mix[j]]} for j in range(G)]
     return {"estimate": est, "se": se, "failures": int((g < 0).sum()), "history": hist,
-            "levels": levels, "reached": reached, "slow": False, "q": q.tolist(), "proposal": proposal,
+            "levels": levels, "reached": reached, "slow": False, "q": q.tolist(),
+            "proposal": proposal,
             "best": sorted(best.values(), key=lambda b: -b[0]),
             "plain": plain + int(defensive.sum()),
             "n_eff": float(w.sum() ** 2 / (w ** 2).sum()) if w.sum() > 0 else 0.0,
@@ -890,7 +891,7 @@ def _subset_result(ls, rng, budget, confidence, start, method="subset", note="",
         from .signoff import clopper_pearson_upper
 
         up = clopper_pearson_upper(0, n_first, confidence)
-        msg = (f"{note}; " if note else "") + (
+        msg = (f"{msg}; " if msg else "") + (
                f"no scenario failed within the budget after {levels} levels: P < "
                f"{up:.3g} (the first level is plain sampling, at confidence "
                f"{confidence:g})")
