@@ -29,7 +29,9 @@ failure of the sweep.
   ``N(mu, Sigma)`` in the standard space, moved and shaped only in the coordinates that
   stand out of their noise. A tenth of the budget per level (elite fraction 0.1) until 0.1
   of a level fails; the rest is importance sampling from ``0.9 proposal + 0.1
-  distribution`` (weights at most 10), with the normal interval of its standard error.
+  distribution`` (weights at most 10; a quarter of each failing-joint set's share spread
+  over its configurations by their probabilities), with the normal interval of its
+  standard error.
   Measured the most accurate of the four at 10^4 runs on tails that deepen gradually. On
   a margin that jumps its levels come down too slowly (case C of docs/reliability.md):
   when P(g <= level) at the third level is above ``0.1 x 0.4^2`` (about 1e-3 where the
@@ -617,7 +619,8 @@ def _fit_mixture(u, w, sigma_min: float, full: bool, components: int):
 
 def _adaptive_cross_entropy(ls: LimitState, rng, budget: int, rho: float = 0.1,
                             max_levels: int = 6, smooth: float = 0.7, sigma_min: float = 0.5,
-                            full: bool = True, components: int = 2, check_level: int = 3):
+                            full: bool = True, components: int = 2, check_level: int = 3,
+                            within: float = 0.25):
     """The cross-entropy method (Rubinstein; Kurtz & Song 2013) over the whole input:
     the proposal is a categorical ``q`` over the configurations times, per set of failing
     joints, a mixture of up to ``components`` Gaussians ``N(mu, Sigma)`` in the standard
@@ -629,7 +632,10 @@ def _adaptive_cross_entropy(ls: LimitState, rng, budget: int, rho: float = 0.1,
     ``smooth`` new and the rest old, as is ``q``). The levels stop when the level stalls
     (not lower twice in a row) or after ``max_levels``. The rest of the budget is
     importance sampling from the defensive mixture ``0.9 q N(mu, Sigma) + 0.1 p N(0, I)``
-    (p the configurations' probabilities), whose weight p phi / mixture is at most 10.
+    (p the configurations' probabilities), whose weight p phi / mixture is at most 10;
+    before it, a share ``within`` of q's probability of each set of failing joints is
+    spread over that set's configurations in proportion to p (measured: on case B of
+    docs/reliability.md the intervals then held P on 19/20 seeds, 15/20 without).
     Where the levels come down too slowly (:func:`_too_slow` at level ``check_level``),
     it stops there and returns only levels, reached, ``slow=True`` and the runs spent.
 
@@ -719,6 +725,11 @@ def _adaptive_cross_entropy(ls: LimitState, rng, budget: int, rho: float = 0.1,
     if _too_slow(levels, rho, check_level):
         return {"levels": levels, "reached": False, "slow": True, "spent": spent}
     n = budget - spent
+    if within > 0:  # a share of each group's mass spread over its configurations by prior
+        mass = np.bincount(grp, weights=q, minlength=G)
+        prior = np.bincount(grp, weights=probs, minlength=G)
+        q = (1 - within) * q + within * probs * mass[grp] / np.maximum(prior[grp], 1e-300)
+        q = q / q.sum()
     defensive = rng.random(n) < _DEFENSIVE
     cfg = np.where(defensive, rng.choice(C, n, p=probs), rng.choice(C, n, p=q))
     z = rng.standard_normal((n, D))

@@ -149,6 +149,30 @@ def test_cross_entropy_fits_one_component_per_lobe():
     assert r.interval[0] <= p <= r.interval[1] and r.rel_std_error < 0.05
 
 
+def test_cross_entropy_spreads_a_share_over_the_configurations_of_a_failing_set():
+    """Only "joint 1 step + joint 2 step" fails: the levels give the other three
+    configurations with both joints faulty almost no proposal, and before the sampling a
+    quarter of the set's probability is spread back over all four by their probabilities
+    (on the simulator's case B this took the intervals' coverage from 15/20 to 19/20,
+    docs/reliability.md); the estimate still holds P."""
+    dist = sj.ScenarioDistribution()
+    names = [c.name for c in R.configurations(dist)]
+    both = [i for i, n in enumerate(names) if "joint 1" in n and "joint 2" in n]
+    target = names.index("joint 1 step + joint 2 step")
+    ls = Linear(dist, {target: (3.5, A)})
+    probs = np.array([c.prob for c in ls.configs])
+    p = probs[target] * _phi_tail(3.5)
+    r = R.estimate(ls, method="cross-entropy", budget=10_000, seed=0)
+    q = np.array(r.design[0]["q"])
+    mass = q[both].sum()
+    for c in both:
+        assert q[c] >= 0.25 * mass * probs[c] / probs[both].sum() - 1e-12, (names[c], q)
+    assert r.interval[0] <= p <= r.interval[1], (r.estimate, p)
+    no_spread = R._adaptive_cross_entropy(Linear(dist, {target: (3.5, A)}),
+                                          np.random.default_rng(0), 10_000, within=0.0)
+    assert min(no_spread["q"][c] for c in both if c != target) < 0.01, no_spread["q"]
+
+
 class AnyOf(Corner):
     """g(u) = b - max_i u_i over all 24 coordinates: a series system of 24 lobes, which no
     Gaussian (nor a mixture of two) follows; P = 1 - (1 - Phi(-b))^24."""
