@@ -682,7 +682,7 @@ def _adaptive_cross_entropy(ls: LimitState, rng, budget: int, rho: float = 0.1,
             if j not in best or lp[i] > best[j][0]:
                 best[j] = (lp[i], u[i].copy(), int(cfg[i]))
 
-    levels, reached, plain = [], False, 0
+    levels, reached, plain, slow = [], False, 0, False
     for _ in range(max_levels):
         if budget - (ls.runs - start) < 2 * per:
             break
@@ -698,7 +698,8 @@ def _adaptive_cross_entropy(ls: LimitState, rng, budget: int, rho: float = 0.1,
         # rho^k at level k when the proposal follows the tail
         p_level = float(np.mean(np.exp(logw) * elite))
         levels.append({"level": level, "failures": int((g < 0).sum()), "p_level": p_level})
-        if _too_slow(levels, rho, check_level):
+        slow = _too_slow(levels, rho, check_level)
+        if slow:
             break
         # stalled: the level did not come down twice in a row (once can be noise); the rest
         # of the budget goes to the sampling
@@ -722,7 +723,7 @@ def _adaptive_cross_entropy(ls: LimitState, rng, budget: int, rho: float = 0.1,
             reached = True
             break
     spent = ls.runs - start
-    if _too_slow(levels, rho, check_level):
+    if slow:
         return {"levels": levels, "reached": False, "slow": True, "spent": spent}
     n = budget - spent
     if within > 0:  # a share of each group's mass spread over its configurations by prior
@@ -914,11 +915,11 @@ def _subset_result(ls, rng, budget, confidence, start, method="subset", note="",
         s_log = math.sqrt(math.log1p((se / est) ** 2))
         lo, hi = est * math.exp(-zc * s_log), est * math.exp(zc * s_log)
         if levels == 0:  # plain sampling: the exact interval
-            from .signoff import clopper_pearson_upper
+            from .signoff import clopper_pearson_lower, clopper_pearson_upper
 
             tail = 1 - (1 - confidence) / 2
-            lo = 1 - clopper_pearson_upper(n_first - nf, n_first, tail) if nf < n_first else lo
-            hi = clopper_pearson_upper(nf, n_first, tail)
+            lo, hi = (clopper_pearson_lower(nf, n_first, tail),
+                      clopper_pearson_upper(nf, n_first, tail))
     design, dps = [{"levels": levels, "samples_per_level": out["samples_per_level"],
                     "ancestors": out["ancestors"],
                     "std_error_au_beck": float(out["se_au_beck"]), **(extra or {})}], None
