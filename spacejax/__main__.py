@@ -33,6 +33,8 @@ COMMANDS = (
      "rare-failure probability estimators against a brute-force Monte-Carlo sweep"),
     ("python -m benchmarks.derivative_cost --out FILE", "benchmarks.derivative_cost",
      "cost of one gradient per estimator (tanh, smoothing, reverse): compile, run, memory"),
+    ("python -m benchmarks.equal_wallclock --out FILE", "benchmarks.equal_wallclock",
+     "the tuner's search methods on equal wall-clock time, ten seeds, one held-out set"),
 )
 
 DOCS = (

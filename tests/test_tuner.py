@@ -115,6 +115,53 @@ def test_random_search_is_feasible_but_a_floor():
     assert np.linalg.norm(res.theta - OPT) > 0.05  # far from the optimum on this budget
 
 
+class _SlowToy(ToyContext):
+    """The toy problem whose every value call takes ``dt`` seconds of wall time."""
+
+    def __init__(self, *a, dt=0.02, **kw):
+        super().__init__(*a, **kw)
+        self.dt = dt
+
+    def values(self, thetas, part, count=True):
+        import time
+
+        time.sleep(self.dt)
+        return super().values(thetas, part, count)
+
+
+@pytest.mark.parametrize("name", ["cmaes", "hybrid", "random", "gradient"])
+def test_a_time_budget_stops_the_search_and_stamps_every_candidate(name):
+    budget = 10 ** 8  # never reached: the clock stops the search
+    ctx = _SlowToy(A)
+    method = search.make_method(name, np.zeros(N_THETA), budget=budget, population=8, seed=1)
+    res = search.run(method, ctx, budget, time_budget=0.5)
+    walls = [h["wall_s"] for h in res.history]  # a step's candidates share its end time
+    steps = sorted(set(walls))
+    assert steps[-1] >= 0.5 and all(w < 0.5 for w in steps[:-1])  # the crossing step ends it
+    assert steps[0] > 0 and walls == sorted(walls)
+    assert res.search_spent < budget
+    if name == "cmaes":  # the epsilon schedule follows the rollouts the time buys
+        assert method.budget == pytest.approx(res.search_spent, rel=0.3)
+    if name == "hybrid":  # it switched to the gradient at about split (0.6) of the time
+        cma = [h["wall_s"] for h in res.history if h["method"] == "cmaes"]
+        assert method.grad is not None and 0.15 < max(cma) < 0.5, max(cma)
+
+
+def test_incumbents_and_time_to_target_follow_the_search_order():
+    from tuning.compare import incumbents, time_to_target
+
+    h = [{"wall_s": 1.0, "feasible": False, "score": 3.0},
+         {"wall_s": 1.0, "feasible": False, "score": 2.0},
+         {"wall_s": 2.5, "feasible": True, "score": 0.5},   # feasible beats any violation
+         {"wall_s": 4.0, "feasible": False, "score": 0.1},
+         {"wall_s": 5.0, "feasible": True, "score": 0.3}]
+    assert incumbents(h, [0.5, 1.0, 2.0, 3.0, 4.5, 6.0]) == [None, 1, 1, 2, 2, 4]
+    rat = lambda x: {"itae": x}
+    trace = [(10.0, rat(0.2), True), (20.0, rat(0.08), False), (30.0, rat(0.09), True)]
+    assert time_to_target(trace, 0.1) == 30.0  # met all goals *and* the target
+    assert time_to_target(trace, 0.05) is None
+
+
 def test_feasibility_first_order():
     g = Goals()
     ok = {"itae": 0.5, "success": 1.0, "tau": 1.0, "chattering": 1.0, "lam": 1.0}
@@ -201,7 +248,8 @@ def _cli(args, **kw):
     return subprocess.run(CLI + args, capture_output=True, text=True, cwd=ROOT, **kw)
 
 
-_BAD_OPTIONS = [["--budget", "0"], ["--method", "adam"], ["--lam-hat0", "1,x"],
+_BAD_OPTIONS = [["--budget", "0"], ["--time-budget", "0"], ["--time-budget", "inf"],
+                ["--method", "adam"], ["--lam-hat0", "1,x"],
                 ["--max-tau", "-1"], ["--minibatch", "7"], ["--cpu-devices", "999"],
                 ["--t-final", "nan"], ["--lam-bounds", "0.5,0.1"], ["--lam-bounds", "0.1"]]
 
@@ -549,3 +597,33 @@ def test_gradient_method_with_smoothed_constraint_slopes_finds_the_toy_optimum()
     with pytest.raises(ValueError, match="estimator = 'adam' is invalid"):
         search.make_method("gradient", np.zeros(N_THETA), budget=1, population=8, seed=0,
                            estimator="adam")
+
+
+@pytest.mark.slow  # ~30 s: two methods, one seed, 2 s of search each (smoke settings)
+def test_equal_wallclock_comparison_runs_and_traces_the_incumbents():
+    from tuning import compare_methods
+
+    jax.config.update("jax_enable_x64", True)
+    r = compare_methods("smoke", methods=("cmaes", "gradient"), time_budget=2.0, trace_n=4,
+                        trace_every=1.0)
+    assert r["time_budget_s"] == 2.0 and r["budget"] is None
+    for m in ("cmaes", "gradient"):
+        (run,) = r["runs"][m]
+        assert 0 < run["search_spent"] < 10 ** 8  # the clock, not the rollouts, stopped it
+        assert run["wall_s"] >= 2.0
+        assert [t for t, _, _ in run["trace"]] == [1.0, 2.0][-len(run["trace"]):]
+        assert "time_to_target_s" in run and "reached_target" in r["summary"][m]
+    assert r["trace"]["target_itae"] == r["summary"]["cmaes"]["median_itae"]
+
+
+def test_equal_wallclock_benchmark_refuses_bad_input_in_one_line(tmp_path, capsys):
+    from benchmarks import equal_wallclock
+
+    out = tmp_path / "r.json"
+    assert equal_wallclock.main(["--out", str(out), "--seeds", "0,x"]) == 2
+    out.write_text("{}")
+    assert equal_wallclock.main(["--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all("error:" in e for e in err), err
+    assert "--seeds '0,x' is invalid" in err[0] and "--force" in err[1]
+    assert out.read_text() == "{}"  # never written over without --force

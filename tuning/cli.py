@@ -32,7 +32,7 @@ _GOAL_FLAGS = [("--goal-itae", "itae"), ("--min-success", "success"), ("--max-ta
                ("--max-chattering", "chattering"), ("--max-lam", "lam"), ("--margin", "margin"),
                ("--margin-chattering", "chattering_margin"), ("--margin-lam", "lam_margin"),
                ("--success-margin", "success_margin")]
-_CONFIG_FLAGS = ("method", "budget", "population", "minibatch", "train_set", "sigma0", "lr",
+_CONFIG_FLAGS = ("method", "budget", "time_budget", "population", "minibatch", "train_set", "sigma0", "lr",
                  "mu", "split", "t_final", "dt", "dtype", "seed", "holdout", "holdout_seed",
                  "delta_scenarios", "v0_max", "objective", "group_min", "mixture", "select_set",
                  "member_margin", "components", "component_groups", "grad_estimator",
@@ -58,6 +58,9 @@ def parser():
     a("--quick", action="store_true", help="smoke run (6 s horizons, 32 scenarios)")
     a("--method", choices=METHODS, default=None, help=f"search method (default {d.method})")
     a("--budget", type=int, default=None, help=f"rollouts to spend (default {d.budget})")
+    a("--time-budget", type=float, default=None, metavar="SECONDS",
+      help="also stop the search after this many seconds (compilation included; default: "
+           "none). The result then depends on the machine and its load")
     a("--population", type=int, default=None, help=f"candidates per generation (default {d.population})")
     a("--minibatch", type=int, default=None, help=f"scenarios per generation (default {d.minibatch})")
     a("--train-set", type=int, default=None, help=f"training scenarios (default {d.train_set})")
@@ -274,11 +277,14 @@ def resume_config(a):
 class Progress:
     """One line per step on stderr: budget bar, best candidate so far, time and ETA."""
 
-    def __init__(self, stream=None):
+    def __init__(self, stream=None, time_budget=None):
         self.stream = stream or sys.stderr
+        self.time_budget = time_budget
 
     def __call__(self, spent, budget, best, elapsed):
         frac = min(spent / budget, 1.0)
+        if self.time_budget:
+            frac = max(frac, min(elapsed / self.time_budget, 1.0))
         bar = "#" * int(round(20 * frac)) + "." * (20 - int(round(20 * frac)))
         if best is None:
             what = "no candidate yet"
@@ -387,7 +393,7 @@ def _run(a, config, notes) -> int:
         write_json(os.path.join(out, CONFIG_FILE), config.to_dict())
     log(f"  {len(jax.local_devices())} device(s); XLA: {notes}")
     try:
-        tuner.run(None if a.quiet else Progress())
+        tuner.run(None if a.quiet else Progress(time_budget=config.time_budget))
     except (KeyboardInterrupt, Interrupted):
         print(f"{PROG}: interrupted at {tuner.ctx.spent:.0f}/{config.budget} rollouts; the "
               f"checkpoint in {out} continues with --resume", file=sys.stderr)

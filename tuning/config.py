@@ -58,6 +58,8 @@ COMPONENTS = ("members", "base-shifted", "base-initial-shifted", "base-faults-sh
 #: the largest budget accepted: 10^8 rollouts, about 1600 default runs (a day and more on
 #: 2 cores); a larger one is a typo, not a run
 MAX_BUDGET = 10 ** 8
+#: the largest wall-clock budget accepted [s]: a week
+MAX_TIME_BUDGET = 7 * 24 * 3600.0
 
 
 def _int(name, v, lo, hi=None):
@@ -88,6 +90,10 @@ class TuneConfig:
         the end, with as many of the method's own points (CMA-ES means).
       sigma0: CMA-ES initial step in theta units (log-gains). lr, mu: GradientAL's Adam
         rate and penalty. split: share of the budget the hybrid gives to CMA-ES.
+      time_budget: seconds of search (compilation included), or None: the search stops at
+        whichever of ``budget`` and ``time_budget`` comes first. A wall-clock budget makes
+        the result depend on the machine and its load (equal-wall-clock comparisons,
+        ``tuning.compare_methods(time_budget=...)``).
       t_final, dt: horizon and step [s]. dtype: training rollout dtype (validation is
         always float64).
       seed, holdout_seed, holdout: training seed, held-out seed and size (0: no validation).
@@ -144,6 +150,7 @@ class TuneConfig:
     # the search
     method: str = "cmaes"
     budget: int = 64000
+    time_budget: float | None = None
     population: int = 10
     minibatch: int = 128
     train_set: int = 512
@@ -203,6 +210,11 @@ class TuneConfig:
             raise ValueError(f"method = {self.method!r} is invalid: must be one of "
                              f"{', '.join(METHODS)}")
         _int("budget", self.budget, 1, MAX_BUDGET)
+        if self.time_budget is not None:
+            _pos("time_budget", self.time_budget)
+            if self.time_budget > MAX_TIME_BUDGET:
+                raise ValueError(f"time_budget = {self.time_budget!r} is invalid: must be at "
+                                 f"most {MAX_TIME_BUDGET:g} s (a week)")
         _int("population", self.population, 2)
         _int("minibatch", self.minibatch, 4)
         _int("train_set", self.train_set, 4)
@@ -380,4 +392,5 @@ def quick_config(**over) -> TuneConfig:
 
 __all__ = ["TuneConfig", "quick_config", "TRAIN_DIST", "LAM_HAT0_RANGE", "V0_MAX",
            "HOLDOUT_SEED_OFFSET", "DELTA_SEED_OFFSET", "MIXTURE_SEED_OFFSET",
-           "SELECT_SEED_OFFSET", "START_SEED_OFFSET", "STRESS_SEED_OFFSET", "MAX_BUDGET"]
+           "SELECT_SEED_OFFSET", "START_SEED_OFFSET", "STRESS_SEED_OFFSET", "MAX_BUDGET",
+           "MAX_TIME_BUDGET"]

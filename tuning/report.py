@@ -264,7 +264,11 @@ def budget_text(spent: dict | None, config) -> str:
         return f"Budget {config.budget} rollouts."
     b, srch, sel = spent["budget"], spent["search"], spent["selection"]
     s = f"Search budget {b:.0f} rollouts, {srch:.0f} spent by the search"
-    if srch > b:
+    tb = spent.get("time_budget_s")
+    if tb is not None and srch < b:
+        s += (f" (stopped by the time budget of {tb:g} s of search: the result depends on "
+              f"the machine and its load)")
+    elif srch > b:
         last = srch - spent["last_step_from"]
         s += (f" (its last step began at {spent['last_step_from']:.0f}, with "
               f"{b - spent['last_step_from']:.0f} left, and cost {last:.0f}: a step is never "

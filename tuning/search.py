@@ -330,6 +330,9 @@ class Candidate:
     spent: float
     method: str
     part: int
+    #: search seconds when the candidate's step ended (compilation included; 0 in
+    #: checkpoints written before the time budget existed)
+    wall: float = 0.0
 
 
 class CMAES:
@@ -349,6 +352,11 @@ class CMAES:
         self.gen = 0
         self.means = []
         self.budget, self.eps_share, self.eps0 = budget, eps_share, None
+
+    def rescale(self, budget: float):
+        """A wall-clock budget's rollout equivalent, re-estimated after every step
+        (:func:`run`): the epsilon schedule follows it."""
+        self.budget = float(budget)
 
     def epsilon(self, spent: float) -> float:
         """Violation tolerated as feasible (epsilon-constrained ranking): the first
@@ -632,8 +640,16 @@ class Hybrid:
         self.switch = split * budget
         self.grad = None
         self.best = None
+        self.split = float(split)
         self.kw = dict(lr=lr, mu=mu, seed=seed, estimator=estimator, directions=directions,
                        sigma=sigma)
+
+    def rescale(self, budget: float):
+        """A wall-clock budget's rollout equivalent (:func:`run`): the switch to the
+        gradient stays at ``split`` of it."""
+        if self.grad is None:
+            self.switch = self.split * float(budget)
+            self.cma.rescale(self.switch)
 
     def center(self):
         return self.grad.center() if self.grad is not None else self.cma.center()
@@ -688,8 +704,9 @@ class SearchResult:
 
 
 def _record(c: Candidate) -> dict:
-    return {"spent": c.spent, "method": c.method, "part": c.part, "feasible": c.key[0] == 0,
-            "score": c.key[1], "ratios": c.ratios, "theta": [float(x) for x in c.theta]}
+    return {"spent": c.spent, "wall_s": getattr(c, "wall", 0.0), "method": c.method,
+            "part": c.part, "feasible": c.key[0] == 0, "score": c.key[1], "ratios": c.ratios,
+            "theta": [float(x) for x in c.theta]}
 
 
 #: how the finalists are chosen (TuneConfig.select_rule)
@@ -753,24 +770,40 @@ def select(ctx: Context, candidates: list, extra, n_final: int) -> tuple:
 
 
 def run(method, ctx: Context, budget: float, *, n_final: int | None = None,
-        progress=None, candidates: list | None = None, after_step=None) -> SearchResult:
-    """Step ``method`` until ``budget`` rollouts are spent, then :func:`select`.
+        progress=None, candidates: list | None = None, after_step=None,
+        time_budget: float | None = None, clock=None) -> SearchResult:
+    """Step ``method`` until ``budget`` rollouts are spent, or ``time_budget`` seconds of
+    search have passed (whichever comes first), then :func:`select`.
 
     ``candidates``: the list the scored candidates are appended to (a resumed run passes the
     restored one). ``after_step()`` runs after every step (the tuner checkpoints there),
-    before ``progress(spent, budget, best, elapsed_s)``.
+    before ``progress(spent, budget, best, elapsed_s)``. ``clock()``: the search seconds so
+    far (default: since this call; a resumed run passes one that adds the time before the
+    interruption). With a ``time_budget`` the methods' budget-dependent schedules (CMA-ES's
+    epsilon, the hybrid's switch) follow the rollouts the time buys at the rate so far, and
+    the run is no longer the same bit for bit from one machine or load to another.
     """
     t0 = time.perf_counter()
+    clock = clock or (lambda: time.perf_counter() - t0)
     cands = [] if candidates is None else candidates
     best = min(cands, key=lambda c: c.key) if cands else None
     last_from = ctx.spent
-    while ctx.spent < budget:
+
+    def more() -> bool:
+        return ctx.spent < budget and (time_budget is None or clock() < time_budget)
+
+    while more():
         last_from = ctx.spent
         out = method.step(ctx)
+        now = clock()
+        for c in out:
+            c.wall = now
         cands += out
         for c in out:
             if best is None or c.key < best.key:
                 best = c
+        if time_budget is not None and now > 0 and hasattr(method, "rescale"):
+            method.rescale(min(float(budget), ctx.spent * time_budget / now))
         if after_step:
             after_step()
         if progress:

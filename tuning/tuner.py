@@ -247,11 +247,14 @@ class Tuner:
         shown = None if progress is None else (
             lambda spent, budget, best, _: progress(spent, budget, best, self.timing["search_s"]))
         res = search.run(self.method, self.ctx, c.budget, n_final=c.finalists,
-                         candidates=self.candidates, after_step=after_step, progress=shown)
+                         candidates=self.candidates, after_step=after_step, progress=shown,
+                         time_budget=c.time_budget,
+                         clock=lambda: self.timing["search_s"] + time.perf_counter() - last[0])
         self.timing["select_s"] = time.perf_counter() - last[0]
         self.result = {"theta": res.theta, "ratios": res.ratios, "feasible": res.key[0] == 0,
                        "finalists": res.finalists,
-                       "spent": {"budget": c.budget, "search": res.search_spent,
+                       "spent": {"budget": c.budget, "time_budget_s": c.time_budget,
+                                 "search": res.search_spent,
                                  "last_step_from": res.last_step_from,
                                  "selection": res.spent - res.search_spent,
                                  "total": res.spent}}
