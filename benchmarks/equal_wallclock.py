@@ -9,8 +9,8 @@ on 2 cores), ten seeds each, and every result is scored on one common held-out s
 (``tuning.compare_methods("wallclock")``: for each seed the methods share the training set,
 the delta estimate and the paper's reference; one untimed warm-up step per method compiles
 what it calls, so compilation counts as zero for every method alike; the incumbent of every
-run is scored every 10 s on 256 of the held-out scenarios for the time to CMA-ES's median
-final ITAE.) Run it on an otherwise idle machine: a wall-clock budget buys what the machine
+run is scored every 10 s on the held-out scenarios for the time to CMA-ES's median final
+ITAE.) Run it on an otherwise idle machine: a wall-clock budget buys what the machine
 gives, and the load average during the run is written beside the result.
 """
 
@@ -82,6 +82,11 @@ def main(argv=None) -> int:
               f"integers", file=sys.stderr)
         return 2
     methods = None if a.methods is None else tuple(a.methods.split(","))
+    from spacejax import xla
+
+    # before JAX starts: the tuner CLI's XLA settings (one function per rollout loop, FMA
+    # code, one host device with a thread per core), so that a second buys what it buys there
+    notes = xla.configure(small_loops=True, reproducible=False)
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -104,6 +109,7 @@ def main(argv=None) -> int:
     loads = [x for x in loads if x is not None]
     res["machine"] = {"cpus": os.cpu_count(), "platform": platform.platform(),
                       "python": platform.python_version(), "jax": jax.__version__,
+                      "xla": notes,
                       "load_1min": {"min": min(loads), "max": max(loads)} if loads else None}
     res["wall_s"] = time.perf_counter() - t0
     write_json(a.out, res)

@@ -162,6 +162,20 @@ def test_incumbents_and_time_to_target_follow_the_search_order():
     assert time_to_target(trace, 0.05) is None
 
 
+def test_the_search_starts_where_asked_and_the_ratios_stay_against_the_paper():
+    from tuning import Tuner, load_gains
+
+    tuner = Tuner(quick_config(start="default", delta=[0.05, 0.2], holdout=0))
+    tuner.setup()
+    paper = from_gains(sj.paper_gains(), tuner.delta).theta
+    start = from_gains(load_gains("default"), tuner.delta).theta
+    np.testing.assert_array_equal(tuner.ctx.theta0, paper)  # the reference of every ratio
+    np.testing.assert_allclose(tuner.method.center(), start)
+    assert not np.allclose(start, paper)
+    with pytest.raises(ValueError, match="start = 'nope.json' is invalid"):
+        quick_config(start="nope.json")
+
+
 def test_feasibility_first_order():
     g = Goals()
     ok = {"itae": 0.5, "success": 1.0, "tau": 1.0, "chattering": 1.0, "lam": 1.0}
@@ -249,7 +263,7 @@ def _cli(args, **kw):
 
 
 _BAD_OPTIONS = [["--budget", "0"], ["--time-budget", "0"], ["--time-budget", "inf"],
-                ["--method", "adam"], ["--lam-hat0", "1,x"],
+                ["--method", "adam"], ["--start", "no-such-gains.json"], ["--lam-hat0", "1,x"],
                 ["--max-tau", "-1"], ["--minibatch", "7"], ["--cpu-devices", "999"],
                 ["--t-final", "nan"], ["--lam-bounds", "0.5,0.1"], ["--lam-bounds", "0.1"]]
 

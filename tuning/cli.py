@@ -38,7 +38,7 @@ _CONFIG_FLAGS = ("method", "budget", "time_budget", "population", "minibatch", "
                  "member_margin", "components", "component_groups", "grad_estimator",
                  "directions", "smooth_sigma", "robustness", "start_set", "start_horizon",
                  "start_margin",
-                 "stress_set", "stress_success", "select_rule")
+                 "stress_set", "stress_success", "select_rule", "start")
 
 
 def parser():
@@ -92,6 +92,9 @@ def parser():
     a("--compile-cache", metavar="DIR", default=None,
       help="keep compiled programs in DIR (JAX's persistent cache): a later run with the "
            "same settings skips most compilation; the result does not depend on it")
+    a("--start", default=None, metavar="paper|NAME|FILE",
+      help="where the search starts: the paper's gains (default), a shipped gains name "
+           "(default) or a gains file; the ratios are always against the paper's gains")
     a("--quiet", action="store_true", help="no progress line")
     a("--grad-estimator", choices=("tanh", "mixed", "smooth"), default=None,
       help=f"gradient methods: slopes from the tanh rollout, tanh for ITAE and antithetic "

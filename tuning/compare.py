@@ -36,9 +36,9 @@ PROFILES = {
                  config={}, holdout=512),
     # issue 27, part 3: the default run's search time (about 60 s on 2 cores) for every
     # method, ten seeds, one common held-out set of 1000; the incumbents every 10 s scored
-    # on 256 of those scenarios for the time to target
+    # on all of it for the time to target (256 could not resolve the 99.5 % success goal)
     "wallclock": dict(seeds=tuple(range(10)), methods=("cmaes", "gradient", "hybrid", "random"),
-                      config={}, holdout=1000, time_budget=60.0, trace_n=256,
+                      config={}, holdout=1000, time_budget=60.0, trace_n=1000,
                       trace_every=10.0),
 }
 
@@ -244,6 +244,7 @@ def _trace(runs, ho, n, time_budget, every, goals, cfg, devices, log):
                     rat = holdout_ratios(statistics(t, goals), ref[key])
                     scored[i] = (rat, all(goal_met(rat, goals).values()))
             r["trace"] = [(float(t), *scored[i]) for t, i in zip(times, idx) if i is not None]
+            r["trace_theta"] = [hist[i]["theta"] for i in idx if i is not None]
 
 
 __all__ = ["compare_methods", "PROFILES", "incumbents", "time_to_target"]

@@ -145,6 +145,8 @@ class TuneConfig:
       select_rule: how the finalists are chosen (``tuning.search.SELECT_RULES``): "margins"
         (feasible at the training limits first, then the least violation) or "goals" (then
         the finalists feasible at the goals themselves, by objective, before the rest).
+      start: where the search starts: "paper" (the paper's gains), a shipped gains name
+        ("default") or a gains file; the ratios are always against the paper's gains.
     """
 
     # the search
@@ -192,6 +194,7 @@ class TuneConfig:
     stress_set: int = 0
     stress_success: float = 0.8
     select_rule: str = "margins"
+    start: str = "paper"
     # gradient estimates
     grad_estimator: str = "tanh"
     directions: int = 8
@@ -272,6 +275,11 @@ class TuneConfig:
             raise ValueError(f"select_rule = {self.select_rule!r} is invalid: must be one of "
                              f"{', '.join(SELECT_RULES)}")
         _int("stress_set", self.stress_set, 0)
+        if not isinstance(self.start, str) or not self.start:
+            raise ValueError(f"start = {self.start!r} is invalid: must be 'paper', a shipped "
+                             f"gains name or a gains file")
+        if self.start != "paper":
+            self.start_gains()
         if isinstance(self.stress_success, bool) or not isinstance(self.stress_success, (int, float)) \
                 or not 0 < self.stress_success <= 1:
             raise ValueError(f"stress_success = {self.stress_success!r} is invalid: must be in (0, 1]")
@@ -347,6 +355,22 @@ class TuneConfig:
             return [s] + [s + MIXTURE_SEED_OFFSET + 101 * i for i in range(len(FAMILY))]
         off = SELECT_SEED_OFFSET if kind == "select" else START_SEED_OFFSET
         return [s + off] + [s + off + 101 * (i + 1) for i in range(len(FAMILY))]
+
+    def start_gains(self):
+        """The SMFTCGains the search starts from (None: the paper's)."""
+        if self.start == "paper":
+            return None
+        import warnings
+
+        from .gainsfile import load_gains
+
+        try:
+            with warnings.catch_warnings():  # a run that missed its goals is still a start
+                warnings.simplefilter("ignore")
+                return load_gains(self.start)
+        except (OSError, ValueError, TypeError) as e:
+            raise ValueError(f"start = {self.start!r} is invalid: must be 'paper', a shipped "
+                             f"gains name or a gains file ({' '.join(str(e).split())})") from None
 
     def goals_(self) -> Goals:
         return Goals(**self.goals)

@@ -181,7 +181,12 @@ class Tuner:
                                   start_margin=c.start_margin, stress=stress_set(c),
                                   select_stress=stress_set(c, "select"),
                                   stress_success=c.stress_success, select_rule=c.select_rule)
-        self.method = self._make_method(init.theta)
+        x0 = init.theta
+        if c.start != "paper":  # the search starts there; the ratios stay against the paper's
+            st = from_gains(c.start_gains(), delta)
+            x0 = st.theta
+            self.log(f"the search starts from {c.start}" + (f" ({st.note})" if st.note else ""))
+        self.method = self._make_method(x0)
         self.timing["setup_s"] = time.perf_counter() - t0
 
     def _make_method(self, theta0):
