@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from . import search
-from .config import TuneConfig, quick_config
+from .config import MAX_BUDGET, TuneConfig, _pos, quick_config
 from .engine import RolloutSettings, population_metrics
 from .gainsfile import load_document
 from .params import THETA_NAMES
@@ -88,8 +88,6 @@ def compare_methods(profile: str = "quick", *, seeds=None, methods=None, log=Non
     the summary gives the time at which it first met all five goals with an ITAE ratio at
     or below CMA-ES's median final one."""
     from .tuner import Tuner, sample_batch
-    from .params import from_gains
-    import spacejax as sj
 
     if profile not in PROFILES:
         raise ValueError(f"profile = {profile!r} is invalid: must be one of {', '.join(PROFILES)}")
@@ -101,8 +99,8 @@ def compare_methods(profile: str = "quick", *, seeds=None, methods=None, log=Non
     time_budget = prof.get("time_budget") if time_budget is None else time_budget
     trace_n = int(prof.get("trace_n", 0) if trace_n is None else trace_n)
     trace_every = float(prof.get("trace_every", 10.0) if trace_every is None else trace_every)
-    if time_budget is not None and not (float(time_budget) > 0 and np.isfinite(time_budget)):
-        raise ValueError(f"time_budget = {time_budget!r} is invalid: must be a finite number > 0")
+    if time_budget is not None:
+        _pos("time_budget", time_budget)
     if trace_n < 0 or not (trace_every > 0 and np.isfinite(trace_every)):
         raise ValueError(f"trace_n = {trace_n!r}, trace_every = {trace_every!r} are invalid: "
                          f"trace_n must be >= 0 and trace_every a finite number > 0")
@@ -145,8 +143,6 @@ def compare_methods(profile: str = "quick", *, seeds=None, methods=None, log=Non
             if time_budget is None:
                 res = search.run(tuner.method, ctx, cfg.budget, n_final=cfg.finalists)
             else:
-                from .config import MAX_BUDGET
-
                 res = search.run(tuner.method, ctx, MAX_BUDGET, n_final=cfg.finalists,
                                  time_budget=float(time_budget))
             wall = time.perf_counter() - t0
@@ -168,15 +164,11 @@ def compare_methods(profile: str = "quick", *, seeds=None, methods=None, log=Non
     settings = RolloutSettings(t_final=float(cfg0.t_final), dt=float(cfg0.dt), dtype="float64",
                                lam_bounds=tuple(cfg0.lam_bounds))
     log(f"scoring {len(results)} results on {n_ho} held-out scenarios ...")
-    paper_stats = {}  # the paper's gains per delta (one per seed), computed once
+    paper_stats = {}
     for m, seed, theta, delta, res, wall in results:
-        paper = from_gains(sj.paper_gains(), delta).theta
-        key = tuple(np.asarray(delta, float))
-        if key not in paper_stats:
-            paper_stats[key] = statistics(population_metrics(paper[None], ho, delta, settings,
-                                                             devices=devices)[0], goals)
         terms = population_metrics(theta[None], ho, delta, settings, devices=devices)
-        rat = holdout_ratios(statistics(terms[0], goals), paper_stats[key])
+        rat = holdout_ratios(statistics(terms[0], goals),
+                             _paper_stats(paper_stats, ho, delta, settings, goals, devices))
         met = goal_met(rat, goals)
         runs[m].append({"seed": seed, "train": res.ratios, "train_feasible": res.key[0] == 0,
                         "holdout": rat, "goals_met": met, "all_met": all(met.values()),
@@ -199,8 +191,7 @@ def compare_methods(profile: str = "quick", *, seeds=None, methods=None, log=Non
                                                          for r in rs])}
         if rs and "trace" in rs[0]:
             for r in rs:
-                r["time_to_target_s"] = time_to_target(
-                    [(t, rat, met) for t, rat, met in r["trace"]], target)
+                r["time_to_target_s"] = time_to_target(r["trace"], target)
             tt = [r["time_to_target_s"] for r in rs]
             summary[m]["reached_target"] = int(sum(t is not None for t in tt))
             summary[m]["median_time_to_target_s"] = _median([t for t in tt if t is not None])
@@ -214,12 +205,23 @@ def compare_methods(profile: str = "quick", *, seeds=None, methods=None, log=Non
     return out
 
 
-def _trace(runs, ho, n, time_budget, every, goals, cfg, devices, log):
-    """Score every run's incumbent at every ``every`` seconds on the first ``n`` held-out
-    scenarios (the training dtype): ``run["trace"] = [(t, ratios, all goals met)]``."""
+def _paper_stats(cache: dict, batch, delta, settings, goals, devices):
+    """The paper's gains' statistics on ``batch`` for this ``delta`` (one per seed), computed
+    once per cache."""
     from .params import from_gains
     import spacejax as sj
 
+    key = tuple(np.asarray(delta, float))
+    if key not in cache:
+        paper = from_gains(sj.paper_gains(), delta).theta
+        cache[key] = statistics(population_metrics(paper[None], batch, delta, settings,
+                                                   devices=devices)[0], goals)
+    return cache[key]
+
+
+def _trace(runs, ho, n, time_budget, every, goals, cfg, devices, log):
+    """Score every run's incumbent at every ``every`` seconds on the first ``n`` held-out
+    scenarios (the training dtype): ``run["trace"] = [(t, ratios, all goals met)]``."""
     sub = ho.take(np.arange(min(n, len(ho))))
     settings = RolloutSettings(t_final=float(cfg.t_final), dt=float(cfg.dt), dtype=cfg.dtype,
                                lam_bounds=tuple(cfg.lam_bounds))
@@ -229,11 +231,7 @@ def _trace(runs, ho, n, time_budget, every, goals, cfg, devices, log):
     for m, rs in runs.items():
         for r in rs:
             hist, delta = r.pop("_history"), r.pop("_delta")
-            key = tuple(delta)
-            if key not in ref:
-                paper = from_gains(sj.paper_gains(), delta).theta
-                ref[key] = statistics(population_metrics(paper[None], sub, delta, settings,
-                                                         devices=devices)[0], goals)
+            paper = _paper_stats(ref, sub, delta, settings, goals, devices)
             idx = incumbents(hist, times)
             uniq = sorted({i for i in idx if i is not None})
             scored = {}
@@ -241,7 +239,7 @@ def _trace(runs, ho, n, time_budget, every, goals, cfg, devices, log):
                 th = np.stack([np.asarray(hist[i]["theta"], float) for i in uniq])
                 terms = population_metrics(th, sub, delta, settings, devices=devices)
                 for i, t in zip(uniq, terms):
-                    rat = holdout_ratios(statistics(t, goals), ref[key])
+                    rat = holdout_ratios(statistics(t, goals), paper)
                     scored[i] = (rat, all(goal_met(rat, goals).values()))
             r["trace"] = [(float(t), *scored[i]) for t, i in zip(times, idx) if i is not None]
             r["trace_theta"] = [hist[i]["theta"] for i in idx if i is not None]
