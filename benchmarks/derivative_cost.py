@@ -23,6 +23,8 @@ Estimators (:data:`ESTIMATORS`):
 * ``smooth``: antithetic Gaussian smoothing of the true-sign statistics, ``--directions``
   pairs (default 16: 32 value rollouts per scenario), as ``tuning.gradcheck``;
 * ``mixed``: ``tanh`` for the ITAE slope, ``smooth`` for the others (GRAD_COST + 32);
+* ``fd``: central differences of the true-sign statistics along the 7 searched entries
+  (14 value rollouts per scenario; the gradient tuner's ``--grad-estimator fd``);
 * ``reverse``: true-sign values plus one ``jax.vjp`` of the tanh-sign rollout's
   per-scenario terms through ``spacejax.simulate``, pulled back with the cotangent of the
   batch-mean ITAE (a scalar objective; any other cotangent, e.g. the tuner's augmented
@@ -61,7 +63,7 @@ from spacejax.cli.common import command
 from ._worker import _status_kb  # /proc/self/status fields, as the benchmark workers read them
 
 PROG = "python -m benchmarks.derivative_cost"
-ESTIMATORS = ("value", "tanh", "smooth", "mixed", "reverse", "reverse-checkpoint")
+ESTIMATORS = ("value", "tanh", "smooth", "mixed", "fd", "reverse", "reverse-checkpoint")
 MARK = "@@RESULT@@"
 ROOT = Path(__file__).resolve().parent.parent
 #: theta's paper point and the gate's first draw seed (tuning.gradcheck.GateSettings.seed)
@@ -177,7 +179,7 @@ def worker(p: dict) -> dict:
     cfg = tune_config(p["t_final"], p["dt"])
     goals = cfg.goals_()
     batch = sample_batch(cfg, p["seed"], p["n"])
-    gs = gc.GateSettings(estimator="smooth" if est == "smooth" else "mixed", n=max(p["n"], 4),
+    gs = gc.GateSettings(estimator=est if est in ("smooth", "fd") else "mixed", n=max(p["n"], 4),
                          directions=p["directions"], sigma=p["sigma"], t_final=p["t_final"],
                          dt=p["dt"], dtype=p["dtype"])
     rng = np.random.default_rng(p["seed"])
@@ -189,9 +191,9 @@ def worker(p: dict) -> dict:
 
         def call():
             population_metrics(theta[None], batch, delta, settings)
-    elif est in ("tanh", "smooth", "mixed"):
+    elif est in ("tanh", "smooth", "mixed", "fd"):
         nominal = {"tanh": GRAD_COST, "smooth": 2 * p["directions"],
-                   "mixed": GRAD_COST + 2 * p["directions"]}[est]
+                   "mixed": GRAD_COST + 2 * p["directions"], "fd": 2 * len(gc.SEARCHED)}[est]
 
         def call():
             gc._estimate(est, theta, batch, delta, settings, goals, gs, rng, None)

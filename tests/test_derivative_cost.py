@@ -30,9 +30,10 @@ def _positive(x):
 #: the estimators of the tiny run: each worker branch once. Left out: plain "reverse", the
 #: "reverse-checkpoint" worker with checkpoint=None (the reverse-mode gradient without
 #: checkpointing is tested against central differences in tests/test_tuning.py), whose cold
-#: compile alone took 90 of the test's 307 s on the 2-core VM; and "smooth", the same branch
-#: as "mixed" (both call tuning.gradcheck._estimate, tested in tests/test_gradcheck.py)
-TINY = [e for e in DC.ESTIMATORS if e not in ("reverse", "smooth")]
+#: compile alone took 90 of the test's 307 s on the 2-core VM; and "smooth" and "fd", the
+#: same branch as "mixed" (all call tuning.gradcheck._estimate, tested in
+#: tests/test_gradcheck.py)
+TINY = [e for e in DC.ESTIMATORS if e not in ("reverse", "smooth", "fd")]
 #: the tiny run's workers compile with XLA's default setting: reverse mode compiled ~3x
 #: faster so (benchmarks/results/derivative_cost_reverse_*.json); the figures are not checked
 TINY_ENV = {**os.environ, "SPACEJAX_XLA_DEFAULTS": "1"}

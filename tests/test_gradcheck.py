@@ -60,6 +60,40 @@ def test_gate_table_on_a_small_case():
     assert row["fd_se_0.1"] == pytest.approx(np.std(fds, ddof=1) / 2, rel=1e-9)
 
 
+@pytest.mark.slow  # ~15 s
+def test_fd_estimator_is_measured_on_draws_of_its_own():
+    """The gate's reference is a finite difference too: the ``fd`` estimator (the gradient
+    tuner's central differences on a minibatch) is measured on scenarios the gate's FD never
+    uses, so the check is whether a slope from one draw holds on others (by hand here)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from tuning.config import TuneConfig
+    from tuning.engine import RolloutSettings, population_metrics
+    from tuning.tuner import sample_batch
+
+    theta, delta, _ = G.point("paper")
+    gs = G.GateSettings(estimator="fd", n=8, draws=4, steps=(0.1,), sigma=0.05,
+                        t_final=1.5, dt=2e-3, dtype="float64", seed=7)
+    gate = G.run_gate(theta, delta, gs)
+    assert gate["cost_rollouts_per_scenario"] == 2 * len(G.SEARCHED) == 14
+    cfg = TuneConfig(t_final=1.5, dt=2e-3, dist=G.scaled_dist(1.5))
+    st = RolloutSettings(t_final=1.5, dt=2e-3, dtype="float64")
+    goals = cfg.goals_()
+    e = np.zeros(8)
+    e[0] = gs.sigma
+    own, gates = [], []
+    for d in range(gs.draws):
+        for seed, acc in ((gs.seed + G.FD_DRAW_OFFSET + d, own), (gs.seed + d, gates)):
+            t = population_metrics(np.stack([theta + e, theta - e]), sample_batch(cfg, seed, gs.n),
+                                   delta, st)
+            acc.append((G.batch_stats(t[0], goals)[0] - G.batch_stats(t[1], goals)[0]) / (2 * gs.sigma))
+    row = next(r for r in gate["rows"] if r["stat"] == "itae" and r["entry"] == "k11")
+    assert row["est"] == pytest.approx(np.mean(own), rel=1e-9)
+    assert row["est_se"] == pytest.approx(np.std(own, ddof=1) / 2, rel=1e-9)
+    assert row["est"] != pytest.approx(np.mean(gates), rel=1e-6)  # not the gate's scenarios
+
+
 def test_objective_gradient_is_the_chain_rule_of_the_objective():
     goals = G.GateSettings and __import__("tuning.config", fromlist=["TuneConfig"]).TuneConfig().goals_()
     ref = np.array([1.0, 200.0, 100.0, 0.1, 0.0])

@@ -332,11 +332,13 @@ def test_resume_needs_a_checkpoint_and_a_corrupt_one_gets_one_line(tmp_path):
 #: generations), hybrid is stopped in its gradient phase, after the CMA-ES one
 _RESUME_RUNS = {"cmaes": ({"budget": 6400}, 1600), "random": ({"budget": 6400}, 1600),
                 "gradient": ({"budget": 2000}, 400),
-                "hybrid": ({"budget": 2400, "split": 0.2}, 480)}
+                "hybrid": ({"budget": 2400, "split": 0.2}, 480),
+                "gradient-fd": ({"budget": 2400, "grad_estimator": "fd", "lr_final": 0.01,
+                                 "lr": 0.1}, 480)}
 
 
 @pytest.mark.slow  # 43 s for the four on the 2-core VM
-@pytest.mark.parametrize("method", search.METHODS)
+@pytest.mark.parametrize("method", sorted(_RESUME_RUNS))
 def test_resumed_run_equals_an_uninterrupted_one(tmp_path, method):
     """Every method, stopped after a checkpointed step (its state pickled to DIR, as the
     CLI's Ctrl-C leaves it) and resumed from DIR, ends with the gains, ratios and rollouts
@@ -344,7 +346,7 @@ def test_resumed_run_equals_an_uninterrupted_one(tmp_path, method):
     from tuning.tuner import Tuner
 
     over, past = _RESUME_RUNS[method]
-    cfg = quick_config(delta=[0.05, 0.08], holdout=0, method=method, **over)
+    cfg = quick_config(delta=[0.05, 0.08], holdout=0, method=method.split("-")[0], **over)
     full = Tuner(cfg, None)
     full.setup()
     want = full.run()
@@ -611,6 +613,59 @@ def test_gradient_method_with_smoothed_constraint_slopes_finds_the_toy_optimum()
     with pytest.raises(ValueError, match="estimator = 'adam' is invalid"):
         search.make_method("gradient", np.zeros(N_THETA), budget=1, population=8, seed=0,
                            estimator="adam")
+
+
+def test_gradient_method_with_central_difference_slopes_finds_the_toy_optimum():
+    """--grad-estimator fd: central differences of the values along each searched entry
+    (1 + 2 x 7 candidates per step, every one kept as a candidate), with the cosine step
+    size schedule (--lr-final)."""
+    ctx = ToyContext(A)
+    budget = 8 * 15 * 300
+    method = search.make_method("gradient", np.zeros(N_THETA), budget=budget, population=8,
+                                seed=1, lr=0.05, lr_final=0.005, mu=20.0, estimator="fd",
+                                sigma=0.05)
+    res = search.run(method, ctx, budget)
+    assert len(res.history) == 15 * method.it  # the center and its 14 neighbours per step
+    assert res.key[0] == 0, res.ratios
+    assert res.theta[0] == pytest.approx(0.35, abs=0.02)
+    assert np.max(np.abs(res.theta[1:] - A[1:])) < 0.05, res.theta
+    assert res.theta[2] == 0.0  # alpha is not searched
+
+
+def test_method_gradient_takes_its_preset_under_the_flags_given():
+    """``--method gradient`` runs with GRADIENT_PRESET (central differences, Adam 0.1 ->
+    0.01, population 15, twice the budget) unless a flag says otherwise; other methods and
+    --quick's sizes keep theirs."""
+    from tuning.cli import build_config, parser
+    from tuning.config import GRADIENT_PRESET
+
+    def cfg(*flags):
+        return build_config(parser().parse_args(["--out", "x", *flags]))
+
+    c = cfg("--method", "gradient")
+    assert {k: getattr(c, k) for k in GRADIENT_PRESET} == GRADIENT_PRESET
+    assert c == TuneConfig.for_method("gradient")
+    c = cfg("--method", "gradient", "--lr", "0.2", "--grad-estimator", "tanh")
+    assert (c.lr, c.grad_estimator, c.population, c.lr_final) == (0.2, "tanh", 15, 0.01)
+    c = cfg("--method", "gradient", "--quick")
+    assert (c.grad_estimator, c.lr_final) == ("fd", 0.01)
+    assert (c.budget, c.population) == (quick_config().budget, quick_config().population)
+    for flags in ((), ("--method", "hybrid"), ("--method", "cmaes")):
+        c = cfg(*flags)
+        assert (c.grad_estimator, c.lr, c.lr_final, c.budget) == ("tanh", 0.05, None, 64000)
+
+
+def test_step_size_schedule_goes_from_lr_to_lr_final_over_the_budget():
+    m = search.GradientAL(np.zeros(N_THETA), lr=0.1, lr_final=0.01, budget=1000.0)
+    r = [m.rate(s) for s in np.linspace(0, 1200, 13)]
+    assert r[0] == pytest.approx(0.1) and r[5] == pytest.approx(0.055)
+    assert r[10] == pytest.approx(0.01) and r[12] == pytest.approx(0.01)  # past the budget
+    assert all(a >= b for a, b in zip(r, r[1:]))
+    assert search.GradientAL(np.zeros(N_THETA), lr=0.1, budget=1000.0).rate(500) == 0.1
+    m.rescale(2000.0)  # a time budget's estimate: the schedule stretches
+    assert m.rate(1000) == pytest.approx(0.055)
+    with pytest.raises(ValueError, match="lr_final = 0 is invalid"):
+        TuneConfig(lr_final=0)
 
 
 @pytest.mark.slow  # ~30 s: two methods, one seed, 2 s of search each (smoke settings)

@@ -33,7 +33,7 @@ _GOAL_FLAGS = [("--goal-itae", "itae"), ("--min-success", "success"), ("--max-ta
                ("--margin-chattering", "chattering_margin"), ("--margin-lam", "lam_margin"),
                ("--success-margin", "success_margin")]
 _CONFIG_FLAGS = ("method", "budget", "time_budget", "population", "minibatch", "train_set", "sigma0", "lr",
-                 "mu", "split", "t_final", "dt", "dtype", "seed", "holdout", "holdout_seed",
+                 "lr_final", "mu", "split", "t_final", "dt", "dtype", "seed", "holdout", "holdout_seed",
                  "delta_scenarios", "v0_max", "objective", "group_min", "mixture", "select_set",
                  "member_margin", "components", "component_groups", "grad_estimator",
                  "directions", "smooth_sigma", "robustness", "start_set", "start_horizon",
@@ -57,15 +57,24 @@ def parser():
     a("--resume", action="store_true", help="continue the run checkpointed in DIR")
     a("--quick", action="store_true", help="smoke run (6 s horizons, 32 scenarios)")
     a("--method", choices=METHODS, default=None, help=f"search method (default {d.method})")
-    a("--budget", type=int, default=None, help=f"rollouts to spend (default {d.budget})")
+    from .config import GRADIENT_PRESET as G
+
+    a("--budget", type=int, default=None,
+      help=f"rollouts to spend (default {d.budget}; --method gradient: {G['budget']})")
     a("--time-budget", type=float, default=None, metavar="SECONDS",
       help="also stop the search after this many seconds (compilation included; default: "
            "none). The result then depends on the machine and its load")
-    a("--population", type=int, default=None, help=f"candidates per generation (default {d.population})")
+    a("--population", type=int, default=None,
+      help=f"candidates per generation or value call (default {d.population}; --method "
+           f"gradient: {G['population']})")
     a("--minibatch", type=int, default=None, help=f"scenarios per generation (default {d.minibatch})")
     a("--train-set", type=int, default=None, help=f"training scenarios (default {d.train_set})")
     a("--sigma0", type=float, default=None, help=f"CMA-ES initial step (default {d.sigma0:g})")
-    a("--lr", type=float, default=None, help=f"gradient methods: Adam rate (default {d.lr:g})")
+    a("--lr", type=float, default=None,
+      help=f"gradient methods: Adam rate (default {d.lr:g}; --method gradient: {G['lr']:g})")
+    a("--lr-final", type=float, default=None,
+      help=f"gradient methods: the rate a cosine schedule takes --lr to by the end of the "
+           f"budget (default: a constant rate; --method gradient: {G['lr_final']:g})")
     a("--mu", type=float, default=None, help=f"gradient methods: penalty (default {d.mu:g})")
     a("--split", type=float, default=None, help=f"hybrid: CMA-ES share of the budget (default {d.split:g})")
     a("--t-final", type=float, default=None, help=f"horizon [s] (default {d.t_final:g})")
@@ -96,14 +105,15 @@ def parser():
       help="where the search starts: the paper's gains (default), a shipped gains name "
            "(default) or a gains file; the ratios are always against the paper's gains")
     a("--quiet", action="store_true", help="no progress line")
-    a("--grad-estimator", choices=("tanh", "mixed", "smooth"), default=None,
+    a("--grad-estimator", choices=("tanh", "mixed", "smooth", "fd"), default=None,
       help=f"gradient methods: slopes from the tanh rollout, tanh for ITAE and antithetic "
-           f"smoothing of the true-sign values for the constraints, or smoothing for all "
-           f"(default {d.grad_estimator})")
+           f"smoothing of the true-sign values for the constraints, smoothing for all, or "
+           f"central differences of the true-sign values (default {d.grad_estimator}; "
+           f"--method gradient: {G['grad_estimator']})")
     a("--directions", type=int, default=None,
       help=f"smoothing: direction pairs per step (default {d.directions})")
     a("--smooth-sigma", type=float, default=None,
-      help=f"smoothing: scale in theta units (default {d.smooth_sigma:g})")
+      help=f"smoothing: scale in theta units; fd: the step (default {d.smooth_sigma:g})")
     from .search import OBJECTIVES
 
     from .config import COMPONENTS
@@ -236,6 +246,11 @@ def _build_config(a):
             d[k] = {**d[k], **kw.pop(k)}
     if "seed" in kw and "holdout_seed" not in kw:
         d["holdout_seed"] = None
+    if kw.get("method") == "gradient":  # its own defaults, under the flags given
+        from .config import GRADIENT_PRESET, PRESET_QUICK
+
+        d.update({k: v for k, v in GRADIENT_PRESET.items()
+                  if k not in kw and (not a.quick or k in PRESET_QUICK)})
     d.update(kw)
     return TuneConfig.from_dict(d)
 

@@ -89,7 +89,9 @@ class TuneConfig:
       finalists: best candidates (by minibatch rank) re-scored on the whole training set at
         the end, with as many of the method's own points (CMA-ES means).
       sigma0: CMA-ES initial step in theta units (log-gains). lr, mu: GradientAL's Adam
-        rate and penalty. split: share of the budget the hybrid gives to CMA-ES.
+        rate and penalty. lr_final: None (a constant rate) or the rate a cosine schedule
+        takes ``lr`` to over the budget. split: share of the budget the hybrid gives to
+        CMA-ES.
       time_budget: seconds of search (compilation included), or None: the search stops at
         whichever of ``budget`` and ``time_budget`` comes first. A wall-clock budget makes
         the result depend on the machine and its load (equal-wall-clock comparisons,
@@ -127,7 +129,9 @@ class TuneConfig:
       grad_estimator, directions, smooth_sigma: the gradient methods' slopes: "tanh"
         (pathwise, every term), "mixed" (tanh for ITAE, antithetic Gaussian smoothing of the
         true-sign values with ``directions`` pairs at scale ``smooth_sigma`` for the
-        constraints) or "smooth" (smoothing for every term); docs/tuning.md section 5.
+        constraints), "smooth" (smoothing for every term) or "fd" (central differences of
+        the true-sign values along each searched entry, step ``smooth_sigma``, on the step's
+        minibatch: 1 + 2 x 7 candidates per step); docs/tuning.md section 5.
       robustness: scenarios per shifted distribution in the report's robustness table.
       start_set, start_horizon, start_margin: the start-transient torque check: every
         candidate also runs ``start_set`` scenarios (half of the training distribution, half
@@ -160,6 +164,7 @@ class TuneConfig:
     # method settings
     sigma0: float = 0.5
     lr: float = 0.05
+    lr_final: float | None = None
     mu: float = 10.0
     split: float = 0.6
     # rollouts and seeds
@@ -301,6 +306,8 @@ class TuneConfig:
                              f"minibatch ({self.minibatch})")
         for name in ("sigma0", "lr", "mu", "t_final", "dt"):
             _pos(name, getattr(self, name))
+        if self.lr_final is not None:
+            _pos("lr_final", self.lr_final)
         if not (isinstance(self.split, (int, float)) and 0 < self.split < 1):
             raise ValueError(f"split = {self.split!r} is invalid: must be in (0, 1)")
         n_steps_for(self.t_final, self.dt)
@@ -391,6 +398,12 @@ class TuneConfig:
         return d
 
     @classmethod
+    def for_method(cls, method: str, **over) -> "TuneConfig":
+        """The config of ``method`` with its own defaults (``"gradient"``:
+        :data:`GRADIENT_PRESET`), then ``over``."""
+        return cls(method=method, **{**(GRADIENT_PRESET if method == "gradient" else {}), **over})
+
+    @classmethod
     def from_dict(cls, d: dict) -> "TuneConfig":
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
@@ -401,6 +414,16 @@ class TuneConfig:
             if d.get(k) is not None:
                 d[k] = tuple(d[k])
         return cls(**d)
+
+
+#: what ``--method gradient`` runs unless told otherwise (``python -m tuning.optimize``,
+#: :meth:`TuneConfig.for_method`; docs/tuning.md section 5): Adam on central differences
+#: of the true-sign values (1 + 2 x 7 candidates per step: one value call at population 15),
+#: its rate taken from 0.1 to 0.01 by a cosine over twice the CMA-ES budget
+GRADIENT_PRESET = dict(grad_estimator="fd", lr=0.1, lr_final=0.01, population=15,
+                       budget=128000)
+#: the preset's entries that --quick keeps (its budget and population are the smoke run's)
+PRESET_QUICK = ("grad_estimator", "lr", "lr_final")
 
 
 def quick_config(**over) -> TuneConfig:
@@ -417,4 +440,4 @@ def quick_config(**over) -> TuneConfig:
 __all__ = ["TuneConfig", "quick_config", "TRAIN_DIST", "LAM_HAT0_RANGE", "V0_MAX",
            "HOLDOUT_SEED_OFFSET", "DELTA_SEED_OFFSET", "MIXTURE_SEED_OFFSET",
            "SELECT_SEED_OFFSET", "START_SEED_OFFSET", "STRESS_SEED_OFFSET", "MAX_BUDGET",
-           "MAX_TIME_BUDGET"]
+           "MAX_TIME_BUDGET", "GRADIENT_PRESET"]

@@ -21,7 +21,12 @@ Estimators (:data:`ESTIMATORS`):
   ``sum_m (f(theta + s u_m) - f(theta - s u_m)) u_m / (2 s M)`` over ``M`` Gaussian
   directions in the searched entries, common scenarios; unbiased for the smoothed
   true-sign objective;
-* ``mixed``: ``tanh`` for the ITAE term, ``smooth`` for the others.
+* ``mixed``: ``tanh`` for the ITAE term, ``smooth`` for the others;
+* ``fd``: central differences of the true-sign statistics along each searched entry, step
+  ``sigma``, on a minibatch (the gradient tuner's ``--grad-estimator fd``). Since the gate's
+  own reference is a finite difference too, ``fd`` is measured on draws of its own (seeds
+  ``seed + FD_DRAW_OFFSET + d``), never on the gate's scenarios: the check is then whether
+  a slope measured on 64 scenarios holds on 64 others.
 
 **Pass rule**: every significant FD slope (|FD| > 2 SE at step 0.1) is matched in sign by
 the estimator's mean, and the cosine between the estimator's gradient of the objective the
@@ -48,7 +53,9 @@ from .engine import TERMS, RolloutSettings, population_grads, population_metrics
 from .params import THETA_NAMES
 
 PROG = "python -m tuning.gradcheck"
-ESTIMATORS = ("tanh", "ste", "smooth", "mixed")
+ESTIMATORS = ("tanh", "ste", "smooth", "mixed", "fd")
+#: the ``fd`` estimator's draws: seeds of their own (see the module docstring)
+FD_DRAW_OFFSET = 1000
 #: the batch statistics the gradient tuner uses (tuning.search.batch_gradients)
 STATS = ("itae", "tau", "chattering", "lam", "success")
 #: searched theta entries (alpha is not: tuning.search.FIXED)
@@ -198,7 +205,7 @@ class GateSettings:
         """Rollouts per scenario of one gradient estimate (one estimator)."""
         smooth = 2 * self.directions
         return {"tanh": GRAD_COST, "ste": GRAD_COST, "smooth": smooth,
-                "mixed": GRAD_COST + smooth}[self.estimator]
+                "mixed": GRAD_COST + smooth, "fd": 2 * len(SEARCHED)}[self.estimator]
 
 
 def _estimate(est, theta, batch, delta, settings, goals, gs, rng, devices):
@@ -224,6 +231,16 @@ def _estimate(est, theta, batch, delta, settings, goals, gs, rng, devices):
         sm = np.zeros((len(STATS), len(THETA_NAMES)))
         sm[:, free] = diff.T @ u / gs.directions
         dst = sm
+    if est == "fd":
+        pts = []
+        for i in SEARCHED:
+            for sgn in (+1, -1):
+                t = np.asarray(theta, float).copy()
+                t[i] += sgn * gs.sigma
+                pts.append(t)
+        terms = population_metrics(np.stack(pts), batch, delta, settings, devices=devices)
+        f = np.stack([batch_stats(t, goals) for t in terms])  # (2 x entries, 5)
+        dst[:, list(SEARCHED)] = ((f[0::2] - f[1::2]) / (2 * gs.sigma)).T
     if est in ("tanh", "ste"):
         dst = path
     elif est == "mixed":
@@ -292,8 +309,9 @@ def run_gate(theta, delta, gs: GateSettings, *, goals=None, devices=None, log=No
             fd[h].append(g)
             fd_obj[h].append(go)
         for name in names:
+            own = batch if name != "fd" else sample_batch(cfg, gs.seed + FD_DRAW_OFFSET + d, gs.n)
             t0 = time.perf_counter()
-            e = _estimate(name, theta, batch, delta, settings, goals, gs, rngs[name], devices)
+            e = _estimate(name, theta, own, delta, settings, goals, gs, rngs[name], devices)
             t_est[name] += time.perf_counter() - t0
             est[name].append(e)
             est_obj[name].append(objective_grad(s0, e, ref, goals))
@@ -438,7 +456,8 @@ def parser():
     p.add_argument("--n", type=int, default=64, help="scenarios per draw (default 64, >= 4)")
     p.add_argument("--draws", type=int, default=4, help="independent draws (default 4, >= 4)")
     p.add_argument("--h", default="0.05,0.1", help="FD steps in theta units (default 0.05,0.1)")
-    p.add_argument("--sigma", type=float, default=0.1, help="smoothing scale (default 0.1)")
+    p.add_argument("--sigma", type=float, default=0.1,
+                   help="smoothing scale, and the fd estimator's step (default 0.1)")
     p.add_argument("--directions", type=int, default=16,
                    help="Gaussian directions of the smoothing estimator (default 16)")
     p.add_argument("--t-final", type=float, default=30.0)

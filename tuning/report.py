@@ -250,8 +250,12 @@ def step_cost_text(config) -> str:
     if config.method in ("cmaes", "random"):
         return gen
     est = config.grad_estimator
+    from .params import N_THETA
+    from .search import FIXED
+
     per = ((GRAD_COST if est in ("tanh", "mixed") else 1.0)
-           + (2 * config.directions if est in ("mixed", "smooth") else 0))
+           + (2 * config.directions if est in ("mixed", "smooth") else 0)
+           + (2 * (N_THETA - len(FIXED)) if est == "fd" else 0))
     grad = f"a gradient step ({est} slopes) costs {per:g} x {mb} rollouts"
     return grad if config.method == "gradient" else f"{gen}, {grad}"
 

@@ -503,10 +503,10 @@ class GradientAL:
     name = "gradient"
     CONSTRAINTS = ("tau", "chattering", "lam", "success")
 
-    ESTIMATORS = ("tanh", "mixed", "smooth")
+    ESTIMATORS = ("tanh", "mixed", "smooth", "fd")
 
     def __init__(self, theta0, *, lr=0.05, mu=10.0, clip=1.0, seed=0, estimator="tanh",
-                 directions=8, sigma=0.1, fixed=FIXED):
+                 directions=8, sigma=0.1, fixed=FIXED, lr_final=None, budget=None, spent0=0.0):
         if estimator not in self.ESTIMATORS:
             raise ValueError(f"estimator = {estimator!r} is invalid: must be one of "
                              f"{', '.join(self.ESTIMATORS)}")
@@ -515,6 +515,8 @@ class GradientAL:
         self.rng = np.random.default_rng(seed)
         self.theta = np.asarray(theta0, float).copy()
         self.lr, self.clip = float(lr), float(clip)
+        self.lr_final = None if lr_final is None else float(lr_final)
+        self.budget, self.spent0 = budget, float(spent0)
         self.tx = self._transform()
         self.opt_state = self.tx.init(self.theta)
         self.mu = float(mu)
@@ -526,7 +528,21 @@ class GradientAL:
     def _transform(self):
         import optax
 
-        return optax.chain(optax.clip_by_global_norm(self.clip), optax.adam(self.lr))
+        return optax.chain(optax.clip_by_global_norm(self.clip), optax.scale_by_adam())
+
+    def rate(self, spent: float) -> float:
+        """Adam's step size after ``spent`` rollouts: ``lr``, or with ``lr_final`` a cosine
+        from ``lr`` to ``lr_final`` over the budget (from ``spent0``, where a hybrid's
+        gradient phase begins)."""
+        if self.lr_final is None or not self.budget or self.budget <= self.spent0:
+            return self.lr
+        f = min(1.0, max(0.0, (spent - self.spent0) / (self.budget - self.spent0)))
+        return self.lr_final + 0.5 * (self.lr - self.lr_final) * (1.0 + math.cos(math.pi * f))
+
+    def rescale(self, budget: float):
+        """A wall-clock budget's rollout equivalent (:func:`run`): the step-size schedule
+        follows it."""
+        self.budget = float(budget)
 
     # A checkpoint holds plain state only: the optax transform is a chain of closures
     # (it cannot be pickled), so it is rebuilt from (lr, clip) on load, and the optimiser
@@ -541,7 +557,7 @@ class GradientAL:
     def __setstate__(self, state):
         import jax
 
-        state = dict(state)
+        state = {"lr_final": None, "budget": None, "spent0": 0.0, **state}  # older checkpoints
         leaves = state.pop("opt_leaves")
         self.__dict__.update(state)
         self.tx = self._transform()
@@ -559,9 +575,10 @@ class GradientAL:
         return [self.theta] + ([np.mean(self.iterates[-k:], axis=0)] if self.iterates else [])
 
     def step(self, ctx: Context) -> list[Candidate]:
-        import optax
-
         part = self.it % len(ctx.parts)
+        if self.estimator == "fd":
+            cands, parts = self._central(ctx, part)
+            return self._update(cands, parts, ctx.spent)
         if self.estimator == "smooth":
             val = ctx.values(self.theta[None], part)[0]
             jac = np.zeros((len(val), len(TERMS), N_THETA))
@@ -572,10 +589,16 @@ class GradientAL:
         parts = batch_gradients(val, jac, ctx.ref[part], ctx.goals)
         if parts and self.estimator != "tanh":
             parts = self._smoothed(ctx, part, parts)
+        return self._update([cand], parts, ctx.spent)
+
+    def _update(self, cands: list, parts: dict, spent: float) -> list[Candidate]:
+        """One Adam step on the augmented Lagrangian from the values and slopes ``parts``
+        (:func:`batch_gradients`' format); ``cands``: the step's scored candidates;
+        ``spent``: the rollouts spent so far (the step size's schedule)."""
         self.it += 1
         if not parts:
             self.skipped += 1
-            return [cand]
+            return cands
         g = parts["itae"][1].copy()
         for c in self.CONSTRAINTS:
             gc, dgc = parts[c]
@@ -584,11 +607,43 @@ class GradientAL:
             self.lam[c] = force
         if not np.all(np.isfinite(g)):
             self.skipped += 1
-            return [cand]
+            return cands
         upd, self.opt_state = self.tx.update(g, self.opt_state, self.theta)
-        self.theta = np.asarray(optax.apply_updates(self.theta, upd), float)
+        self.theta = self.theta - self.rate(spent) * np.asarray(upd, float)
         self.iterates.append(self.theta.copy())
-        return [cand]
+        return cands
+
+    def _central(self, ctx, part) -> tuple[list, dict]:
+        """Central differences of the true-sign values along each searched entry (step
+        ``sigma`` in theta units) on the step's minibatch, common scenarios: 1 + 2 x
+        (searched entries) candidates, every one scored and kept as a candidate of the
+        search. The slope of a batch statistic at the scale the tuner moves, with the true
+        sign (docs/tuning.md section 5: the smoothed rollout is another system for the
+        chattering and torque terms)."""
+        pts = [self.theta.copy()]
+        for i in self.free:
+            for sg in (+1, -1):
+                t = self.theta.copy()
+                t[i] += sg * self.sigma
+                pts.append(t)
+        pts = np.stack(pts)
+        terms = np.concatenate([ctx.values(pts[i:i + ctx.population], part)
+                                for i in range(0, len(pts), ctx.population)])
+        extra = ctx.extras(pts, part)
+        cands = []
+        for j in range(len(pts)):
+            rat, key = ctx.score(terms[j], part, extra[j])
+            cands.append(Candidate(pts[j], rat, key, ctx.spent, self.name, part))
+        vals = [batch_values(t, ctx.ref[part], ctx.goals) for t in terms]
+        if not vals[0] or any(not v for v in vals[1:]):
+            return cands, {}
+        out = {}
+        for k in vals[0]:
+            g = np.zeros(N_THETA)
+            for n, i in enumerate(self.free):
+                g[i] = (vals[1 + 2 * n][k] - vals[2 + 2 * n][k]) / (2 * self.sigma)
+            out[k] = (vals[0][k], g)
+        return cands, out
 
 
     def _smoothed(self, ctx, part, parts) -> dict:
@@ -634,7 +689,7 @@ class Hybrid:
     name = "hybrid"
 
     def __init__(self, theta0, *, budget, split=0.6, sigma0=0.3, population=10, seed=0,
-                 lr=0.03, mu=10.0, estimator="tanh", directions=8, sigma=0.1):
+                 lr=0.03, mu=10.0, estimator="tanh", directions=8, sigma=0.1, lr_final=None):
         self.cma = CMAES(theta0, sigma0=sigma0, population=population, seed=seed,
                          budget=split * budget)
         self.switch = split * budget
@@ -642,14 +697,18 @@ class Hybrid:
         self.best = None
         self.split = float(split)
         self.kw = dict(lr=lr, mu=mu, seed=seed, estimator=estimator, directions=directions,
-                       sigma=sigma)
+                       sigma=sigma, lr_final=lr_final)
+        self.budget = float(budget)
 
     def rescale(self, budget: float):
         """A wall-clock budget's rollout equivalent (:func:`run`): the switch to the
         gradient stays at ``split`` of it."""
+        self.budget = float(budget)
         if self.grad is None:
             self.switch = self.split * float(budget)
             self.cma.rescale(self.switch)
+        else:
+            self.grad.rescale(budget)
 
     def center(self):
         return self.grad.center() if self.grad is not None else self.cma.center()
@@ -667,7 +726,7 @@ class Hybrid:
             return out
         if self.grad is None:
             start = self.best.theta if self.best is not None else self.cma.center()
-            self.grad = GradientAL(start, **self.kw)
+            self.grad = GradientAL(start, budget=self.budget, spent0=ctx.spent, **self.kw)
         out = self.grad.step(ctx)
         for c in out:
             c.method = "hybrid-gradient"
@@ -681,7 +740,7 @@ def make_method(name: str, theta0, *, budget: float, population: int, seed: int,
     if name == "random":
         return RandomSearch(theta0, population=population, seed=seed, **kw)
     if name == "gradient":
-        return GradientAL(theta0, seed=seed, **kw)
+        return GradientAL(theta0, seed=seed, budget=budget, **kw)
     if name == "hybrid":
         return Hybrid(theta0, budget=budget, population=population, seed=seed, **kw)
     raise ValueError(f"method = {name!r} is invalid: must be one of {', '.join(METHODS)}")

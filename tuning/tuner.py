@@ -193,8 +193,9 @@ class Tuner:
         c = self.config
         est = dict(estimator=c.grad_estimator, directions=c.directions, sigma=c.smooth_sigma)
         kw = {"cmaes": dict(sigma0=c.sigma0), "random": {},
-              "gradient": dict(lr=c.lr, mu=c.mu, **est),
-              "hybrid": dict(split=c.split, sigma0=c.sigma0, lr=c.lr, mu=c.mu, **est)}[c.method]
+              "gradient": dict(lr=c.lr, mu=c.mu, lr_final=c.lr_final, **est),
+              "hybrid": dict(split=c.split, sigma0=c.sigma0, lr=c.lr, mu=c.mu,
+                             lr_final=c.lr_final, **est)}[c.method]
         return search.make_method(c.method, theta0, budget=c.budget, population=c.population,
                                   seed=c.seed, **kw)
 
