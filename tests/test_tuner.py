@@ -334,7 +334,7 @@ _RESUME_RUNS = {"cmaes": ({"budget": 6400}, 1600), "random": ({"budget": 6400}, 
                 "gradient": ({"budget": 2000}, 400),
                 "hybrid": ({"budget": 2400, "split": 0.2}, 480),
                 "gradient-fd": ({"budget": 2400, "grad_estimator": "fd", "lr_final": 0.01,
-                                 "lr": 0.1}, 480)}
+                                 "lr": 0.1, "mu": 3.0, "mu_final": 30.0}, 480)}
 
 
 @pytest.mark.slow  # 43 s for the four on the 2-core VM
@@ -648,14 +648,25 @@ def test_method_gradient_takes_its_preset_under_the_flags_given():
     c = cfg("--method", "gradient", "--lr", "0.2", "--grad-estimator", "tanh")
     assert (c.lr, c.grad_estimator, c.population, c.lr_final) == (0.2, "tanh", 15, 0.01)
     c = cfg("--method", "gradient", "--quick")
-    assert (c.grad_estimator, c.lr_final) == ("fd", 0.01)
+    assert (c.grad_estimator, c.lr_final, c.mu, c.mu_final) == ("fd", 0.01, 3.0, 30.0)
     assert (c.budget, c.population) == (quick_config().budget, quick_config().population)
     for flags in ((), ("--method", "hybrid"), ("--method", "cmaes")):
         c = cfg(*flags)
         assert (c.grad_estimator, c.lr, c.lr_final, c.budget) == ("tanh", 0.05, None, 64000)
+        assert (c.mu, c.mu_final) == (10.0, None)
 
 
-def test_step_size_schedule_goes_from_lr_to_lr_final_over_the_budget():
+def test_comparisons_give_the_gradient_its_own_defaults_at_the_common_budget():
+    from tuning.compare import method_config
+
+    c = method_config(TuneConfig(budget=5000), "gradient")
+    assert (c.grad_estimator, c.lr, c.lr_final, c.population, c.budget) == ("fd", 0.1, 0.01, 15, 5000)
+    c = method_config(TuneConfig(grad_estimator="mixed", population=4), "gradient")
+    assert (c.grad_estimator, c.population, c.lr) == ("mixed", 4, 0.1)  # what was set stays
+    assert method_config(TuneConfig(), "hybrid") == TuneConfig(method="hybrid")
+
+
+def test_step_size_and_penalty_schedules_follow_the_budget():
     m = search.GradientAL(np.zeros(N_THETA), lr=0.1, lr_final=0.01, budget=1000.0)
     r = [m.rate(s) for s in np.linspace(0, 1200, 13)]
     assert r[0] == pytest.approx(0.1) and r[5] == pytest.approx(0.055)
@@ -664,6 +675,10 @@ def test_step_size_schedule_goes_from_lr_to_lr_final_over_the_budget():
     assert search.GradientAL(np.zeros(N_THETA), lr=0.1, budget=1000.0).rate(500) == 0.1
     m.rescale(2000.0)  # a time budget's estimate: the schedule stretches
     assert m.rate(1000) == pytest.approx(0.055)
+    p = search.GradientAL(np.zeros(N_THETA), mu=3.0, mu_final=30.0, budget=1000.0)
+    assert [p.penalty(s) for s in (0, 500, 700, 850, 1000, 2000)] == pytest.approx(
+        [3.0, 3.0, 3.0, 3.0 * 10 ** 0.5, 30.0, 30.0])  # a ramp over the last 30 %
+    assert search.GradientAL(np.zeros(N_THETA), mu=3.0, budget=1000.0).penalty(500) == 3.0
     with pytest.raises(ValueError, match="lr_final = 0 is invalid"):
         TuneConfig(lr_final=0)
 

@@ -33,7 +33,7 @@ _GOAL_FLAGS = [("--goal-itae", "itae"), ("--min-success", "success"), ("--max-ta
                ("--margin-chattering", "chattering_margin"), ("--margin-lam", "lam_margin"),
                ("--success-margin", "success_margin")]
 _CONFIG_FLAGS = ("method", "budget", "time_budget", "population", "minibatch", "train_set", "sigma0", "lr",
-                 "lr_final", "mu", "split", "t_final", "dt", "dtype", "seed", "holdout", "holdout_seed",
+                 "lr_final", "mu", "mu_final", "split", "t_final", "dt", "dtype", "seed", "holdout", "holdout_seed",
                  "delta_scenarios", "v0_max", "objective", "group_min", "mixture", "select_set",
                  "member_margin", "components", "component_groups", "grad_estimator",
                  "directions", "smooth_sigma", "robustness", "start_set", "start_horizon",
@@ -75,7 +75,12 @@ def parser():
     a("--lr-final", type=float, default=None,
       help=f"gradient methods: the rate a cosine schedule takes --lr to by the end of the "
            f"budget (default: a constant rate; --method gradient: {G['lr_final']:g})")
-    a("--mu", type=float, default=None, help=f"gradient methods: penalty (default {d.mu:g})")
+    a("--mu", type=float, default=None,
+      help=f"gradient methods: penalty (default {d.mu:g}; --method gradient: {G['mu']:g})")
+    a("--mu-final", type=float, default=None,
+      help=f"gradient methods: the penalty a geometric ramp over the last 30 %% of the "
+           f"budget takes --mu to (default: a constant penalty; --method gradient: "
+           f"{G['mu_final']:g})")
     a("--split", type=float, default=None, help=f"hybrid: CMA-ES share of the budget (default {d.split:g})")
     a("--t-final", type=float, default=None, help=f"horizon [s] (default {d.t_final:g})")
     a("--dt", type=float, default=None, help=f"step [s] (default {d.dt:g})")

@@ -43,6 +43,21 @@ PROFILES = {
 }
 
 
+def method_config(cfg: TuneConfig, method: str) -> TuneConfig:
+    """``cfg`` for ``method`` with the method's own defaults (:meth:`TuneConfig.for_method`:
+    the gradient's estimator, step sizes and population) where ``cfg`` has the plain
+    defaults; the budget stays ``cfg``'s (equal rollouts), as does anything the comparison
+    set."""
+    from .config import GRADIENT_PRESET
+
+    if method != "gradient":
+        return dataclasses.replace(cfg, method=method)
+    plain = TuneConfig()
+    own = {k: v for k, v in GRADIENT_PRESET.items()
+           if k != "budget" and getattr(cfg, k) == getattr(plain, k)}
+    return dataclasses.replace(cfg, method=method, **own)
+
+
 def incumbents(history: list, times) -> list:
     """The index into ``history`` (records of :func:`tuning.search._record`, with their
     ``wall_s``) of the best candidate so far, by the search's own order (feasible first,
@@ -127,7 +142,8 @@ def compare_methods(profile: str = "quick", *, seeds=None, methods=None, log=Non
         ctx = tuner.ctx
         if time_budget is not None and seed == seeds[0]:
             for m in methods:  # untimed warm-up: compile what every method calls
-                tuner.config = dataclasses.replace(cfg, method=m)
+                tuner.config = method_config(cfg, m)
+                ctx.population = tuner.config.population
                 warm = tuner._make_method(ctx.theta0)
                 warm.step(ctx)
                 if m == "hybrid":  # its gradient part too
@@ -136,12 +152,13 @@ def compare_methods(profile: str = "quick", *, seeds=None, methods=None, log=Non
                 log(f"warm-up: {m} compiled")
         for m in methods:
             ctx.spent = 0.0
-            method = dataclasses.replace(cfg, method=m)
+            method = method_config(cfg, m)
             tuner.config = method
+            ctx.population = method.population  # the shape of its value calls
             tuner.method = tuner._make_method(ctx.theta0)
             t0 = time.perf_counter()
             if time_budget is None:
-                res = search.run(tuner.method, ctx, cfg.budget, n_final=cfg.finalists)
+                res = search.run(tuner.method, ctx, method.budget, n_final=cfg.finalists)
             else:
                 res = search.run(tuner.method, ctx, MAX_BUDGET, n_final=cfg.finalists,
                                  time_budget=float(time_budget))
@@ -245,4 +262,4 @@ def _trace(runs, ho, n, time_budget, every, goals, cfg, devices, log):
             r["trace_theta"] = [hist[i]["theta"] for i in idx if i is not None]
 
 
-__all__ = ["compare_methods", "PROFILES", "incumbents", "time_to_target"]
+__all__ = ["compare_methods", "PROFILES", "incumbents", "time_to_target", "method_config"]

@@ -90,8 +90,9 @@ class TuneConfig:
         the end, with as many of the method's own points (CMA-ES means).
       sigma0: CMA-ES initial step in theta units (log-gains). lr, mu: GradientAL's Adam
         rate and penalty. lr_final: None (a constant rate) or the rate a cosine schedule
-        takes ``lr`` to over the budget. split: share of the budget the hybrid gives to
-        CMA-ES.
+        takes ``lr`` to over the budget; mu_final: None (a constant penalty) or the penalty a
+        geometric ramp takes ``mu`` to over the budget. split: share of the budget the
+        hybrid gives to CMA-ES.
       time_budget: seconds of search (compilation included), or None: the search stops at
         whichever of ``budget`` and ``time_budget`` comes first. A wall-clock budget makes
         the result depend on the machine and its load (equal-wall-clock comparisons,
@@ -165,6 +166,7 @@ class TuneConfig:
     sigma0: float = 0.5
     lr: float = 0.05
     lr_final: float | None = None
+    mu_final: float | None = None
     mu: float = 10.0
     split: float = 0.6
     # rollouts and seeds
@@ -306,8 +308,9 @@ class TuneConfig:
                              f"minibatch ({self.minibatch})")
         for name in ("sigma0", "lr", "mu", "t_final", "dt"):
             _pos(name, getattr(self, name))
-        if self.lr_final is not None:
-            _pos("lr_final", self.lr_final)
+        for name in ("lr_final", "mu_final"):
+            if getattr(self, name) is not None:
+                _pos(name, getattr(self, name))
         if not (isinstance(self.split, (int, float)) and 0 < self.split < 1):
             raise ValueError(f"split = {self.split!r} is invalid: must be in (0, 1)")
         n_steps_for(self.t_final, self.dt)
@@ -419,11 +422,13 @@ class TuneConfig:
 #: what ``--method gradient`` runs unless told otherwise (``python -m tuning.optimize``,
 #: :meth:`TuneConfig.for_method`; docs/tuning.md section 5): Adam on central differences
 #: of the true-sign values (1 + 2 x 7 candidates per step: one value call at population 15),
-#: its rate taken from 0.1 to 0.01 by a cosine over twice the CMA-ES budget
+#: its rate taken from 0.1 to 0.01 by a cosine over twice the CMA-ES budget, and its
+#: penalty 3 (soft: the multipliers overshoot less on a noisy torque tail), ramped to 30 over
+#: the last 30 % of the budget (stiff: the search ends feasible; docs/tuning.md section 5)
 GRADIENT_PRESET = dict(grad_estimator="fd", lr=0.1, lr_final=0.01, population=15,
-                       budget=128000)
+                       budget=128000, mu=3.0, mu_final=30.0)
 #: the preset's entries that --quick keeps (its budget and population are the smoke run's)
-PRESET_QUICK = ("grad_estimator", "lr", "lr_final")
+PRESET_QUICK = ("grad_estimator", "lr", "lr_final", "mu", "mu_final")
 
 
 def quick_config(**over) -> TuneConfig:

@@ -506,7 +506,8 @@ class GradientAL:
     ESTIMATORS = ("tanh", "mixed", "smooth", "fd")
 
     def __init__(self, theta0, *, lr=0.05, mu=10.0, clip=1.0, seed=0, estimator="tanh",
-                 directions=8, sigma=0.1, fixed=FIXED, lr_final=None, budget=None, spent0=0.0):
+                 directions=8, sigma=0.1, fixed=FIXED, lr_final=None, budget=None, spent0=0.0,
+                 mu_final=None):
         if estimator not in self.ESTIMATORS:
             raise ValueError(f"estimator = {estimator!r} is invalid: must be one of "
                              f"{', '.join(self.ESTIMATORS)}")
@@ -520,6 +521,7 @@ class GradientAL:
         self.tx = self._transform()
         self.opt_state = self.tx.init(self.theta)
         self.mu = float(mu)
+        self.mu_final = None if mu_final is None else float(mu_final)
         self.lam = {c: 0.0 for c in self.CONSTRAINTS}
         self.it = 0
         self.skipped = 0
@@ -530,14 +532,35 @@ class GradientAL:
 
         return optax.chain(optax.clip_by_global_norm(self.clip), optax.scale_by_adam())
 
+    def _progress(self, spent: float) -> float | None:
+        """The share of the budget spent (from ``spent0``, where a hybrid's gradient phase
+        begins), or None without a budget."""
+        if not self.budget or self.budget <= self.spent0:
+            return None
+        return min(1.0, max(0.0, (spent - self.spent0) / (self.budget - self.spent0)))
+
     def rate(self, spent: float) -> float:
         """Adam's step size after ``spent`` rollouts: ``lr``, or with ``lr_final`` a cosine
-        from ``lr`` to ``lr_final`` over the budget (from ``spent0``, where a hybrid's
-        gradient phase begins)."""
-        if self.lr_final is None or not self.budget or self.budget <= self.spent0:
+        from ``lr`` to ``lr_final`` over the budget."""
+        f = self._progress(spent)
+        if self.lr_final is None or f is None:
             return self.lr
-        f = min(1.0, max(0.0, (spent - self.spent0) / (self.budget - self.spent0)))
         return self.lr_final + 0.5 * (self.lr - self.lr_final) * (1.0 + math.cos(math.pi * f))
+
+    #: the share of the budget after which the penalty ramps to ``mu_final``
+    MU_RAMP_FROM = 0.7
+
+    def penalty(self, spent: float) -> float:
+        """The augmented Lagrangian's ``mu`` after ``spent`` rollouts: ``mu``, or with
+        ``mu_final`` ``mu`` up to :attr:`MU_RAMP_FROM` of the budget and then a geometric
+        ramp to ``mu_final`` at its end (soft while the search moves far, so that the
+        multipliers do not overshoot on a noisy tail; stiff at the end, so that it ends
+        feasible)."""
+        f = self._progress(spent)
+        if self.mu_final is None or f is None:
+            return self.mu
+        r = max(0.0, (f - self.MU_RAMP_FROM) / (1.0 - self.MU_RAMP_FROM))
+        return self.mu * (self.mu_final / self.mu) ** r
 
     def rescale(self, budget: float):
         """A wall-clock budget's rollout equivalent (:func:`run`): the step-size schedule
@@ -557,7 +580,8 @@ class GradientAL:
     def __setstate__(self, state):
         import jax
 
-        state = {"lr_final": None, "budget": None, "spent0": 0.0, **state}  # older checkpoints
+        state = {"lr_final": None, "budget": None, "spent0": 0.0, "mu_final": None,
+                 **state}  # older checkpoints
         leaves = state.pop("opt_leaves")
         self.__dict__.update(state)
         self.tx = self._transform()
@@ -600,9 +624,10 @@ class GradientAL:
             self.skipped += 1
             return cands
         g = parts["itae"][1].copy()
+        mu = self.penalty(spent)
         for c in self.CONSTRAINTS:
             gc, dgc = parts[c]
-            force = max(0.0, self.lam[c] + self.mu * gc)
+            force = max(0.0, self.lam[c] + mu * gc)
             g += force * dgc
             self.lam[c] = force
         if not np.all(np.isfinite(g)):
@@ -689,7 +714,8 @@ class Hybrid:
     name = "hybrid"
 
     def __init__(self, theta0, *, budget, split=0.6, sigma0=0.3, population=10, seed=0,
-                 lr=0.03, mu=10.0, estimator="tanh", directions=8, sigma=0.1, lr_final=None):
+                 lr=0.03, mu=10.0, estimator="tanh", directions=8, sigma=0.1, lr_final=None,
+                 mu_final=None):
         self.cma = CMAES(theta0, sigma0=sigma0, population=population, seed=seed,
                          budget=split * budget)
         self.switch = split * budget
@@ -697,7 +723,7 @@ class Hybrid:
         self.best = None
         self.split = float(split)
         self.kw = dict(lr=lr, mu=mu, seed=seed, estimator=estimator, directions=directions,
-                       sigma=sigma, lr_final=lr_final)
+                       sigma=sigma, lr_final=lr_final, mu_final=mu_final)
         self.budget = float(budget)
 
     def rescale(self, budget: float):

@@ -193,9 +193,10 @@ class Tuner:
         c = self.config
         est = dict(estimator=c.grad_estimator, directions=c.directions, sigma=c.smooth_sigma)
         kw = {"cmaes": dict(sigma0=c.sigma0), "random": {},
-              "gradient": dict(lr=c.lr, mu=c.mu, lr_final=c.lr_final, **est),
+              "gradient": dict(lr=c.lr, mu=c.mu, lr_final=c.lr_final, mu_final=c.mu_final,
+                               **est),
               "hybrid": dict(split=c.split, sigma0=c.sigma0, lr=c.lr, mu=c.mu,
-                             lr_final=c.lr_final, **est)}[c.method]
+                             lr_final=c.lr_final, mu_final=c.mu_final, **est)}[c.method]
         return search.make_method(c.method, theta0, budget=c.budget, population=c.population,
                                   seed=c.seed, **kw)
 
