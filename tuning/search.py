@@ -497,7 +497,10 @@ class GradientAL:
     """Augmented Lagrangian ``log f + sum_i psi(g_i; lam_i, mu)``, minimised by Adam.
 
     ``psi(g; l, mu) = (max(0, l + mu g)^2 - l^2) / (2 mu)``; after every step the
-    multipliers follow the true-sign constraint values, ``l <- max(0, l + mu g)``.
+    multipliers follow the true-sign constraint values, ``l <- max(0, l + mu g)``. The
+    slopes come from ``estimator`` (:attr:`ESTIMATORS`; "fd": central differences of the
+    true-sign values, docs/tuning.md section 5); with a ``budget``, ``lr_final`` and
+    ``mu_final`` schedule the step size (:meth:`rate`) and the penalty (:meth:`penalty`).
     """
 
     name = "gradient"
@@ -563,8 +566,8 @@ class GradientAL:
         return self.mu * (self.mu_final / self.mu) ** r
 
     def rescale(self, budget: float):
-        """A wall-clock budget's rollout equivalent (:func:`run`): the step-size schedule
-        follows it."""
+        """A wall-clock budget's rollout equivalent (:func:`run`): the step-size and penalty
+        schedules follow it."""
         self.budget = float(budget)
 
     # A checkpoint holds plain state only: the optax transform is a chain of closures
