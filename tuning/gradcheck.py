@@ -64,7 +64,7 @@ SEARCHED = tuple(i for i in range(len(THETA_NAMES)) if i != 2)
 MU = 10.0
 _I = {t: i for i, t in enumerate(TERMS)}
 #: cost of one tanh / ste Jacobian rollout in value rollouts (tuning.search.GRAD_COST)
-from .search import GRAD_COST  # noqa: E402
+from .search import GRAD_COST, axis_points  # noqa: E402
 
 # kept for the earlier API (tests, benchmarks): the batch means of four terms
 CHECKED = ("itae", "chattering", "max_tau", "lam_error")
@@ -232,13 +232,8 @@ def _estimate(est, theta, batch, delta, settings, goals, gs, rng, devices):
         sm[:, free] = diff.T @ u / gs.directions
         dst = sm
     if est == "fd":
-        pts = []
-        for i in SEARCHED:
-            for sgn in (+1, -1):
-                t = np.asarray(theta, float).copy()
-                t[i] += sgn * gs.sigma
-                pts.append(t)
-        terms = population_metrics(np.stack(pts), batch, delta, settings, devices=devices)
+        terms = population_metrics(axis_points(theta, SEARCHED, gs.sigma), batch, delta,
+                                   settings, devices=devices)
         f = np.stack([batch_stats(t, goals) for t in terms])  # (2 x entries, 5)
         dst[:, list(SEARCHED)] = ((f[0::2] - f[1::2]) / (2 * gs.sigma)).T
     if est in ("tanh", "ste"):
@@ -288,14 +283,9 @@ def run_gate(theta, delta, gs: GateSettings, *, goals=None, devices=None, log=No
     for d in range(gs.draws):
         log(f"draw {d + 1}/{gs.draws}: {gs.n} scenarios (seed {gs.seed + d}) ...")
         batch = sample_batch(cfg, gs.seed + d, gs.n)
-        pts = [theta, paper]
-        for h in gs.steps:
-            for i in SEARCHED:
-                for sgn in (+1, -1):
-                    t = theta.copy()
-                    t[i] += sgn * h
-                    pts.append(t)
-        terms = population_metrics(np.stack(pts), batch, delta, settings, devices=devices)
+        pts = np.concatenate([np.stack([theta, paper])]
+                             + [axis_points(theta, SEARCHED, h) for h in gs.steps])
+        terms = population_metrics(pts, batch, delta, settings, devices=devices)
         st = np.stack([batch_stats(t, goals) for t in terms])
         s0, ref = st[0], st[1]
         k = 2

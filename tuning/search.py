@@ -458,6 +458,18 @@ class RandomSearch:
         return out
 
 
+def axis_points(theta, entries, h: float) -> np.ndarray:
+    """(2 len(entries), 8): ``theta + h e_i`` and ``theta - h e_i`` for each entry ``i``, in
+    that order: the points of a central difference along each entry."""
+    pts = []
+    for i in entries:
+        for sg in (+1, -1):
+            t = np.asarray(theta, float).copy()
+            t[i] += sg * h
+            pts.append(t)
+    return np.stack(pts)
+
+
 def batch_gradients(val, jac, ref: dict, goals: Goals) -> dict:
     """Objective and constraint values (true sign) with their gradients (tanh slopes).
 
@@ -648,13 +660,7 @@ class GradientAL:
         search. The slope of a batch statistic at the scale the tuner moves, with the true
         sign (docs/tuning.md section 5: the smoothed rollout is another system for the
         chattering and torque terms)."""
-        pts = [self.theta.copy()]
-        for i in self.free:
-            for sg in (+1, -1):
-                t = self.theta.copy()
-                t[i] += sg * self.sigma
-                pts.append(t)
-        pts = np.stack(pts)
+        pts = np.concatenate([self.theta[None], axis_points(self.theta, self.free, self.sigma)])
         terms = np.concatenate([ctx.values(pts[i:i + ctx.population], part)
                                 for i in range(0, len(pts), ctx.population)])
         extra = ctx.extras(pts, part)
@@ -905,5 +911,5 @@ def run(method, ctx: Context, budget: float, *, n_final: int | None = None,
 
 
 __all__ = ["GRAD_COST", "METHODS", "Context", "Candidate", "CMAES", "RandomSearch",
-           "GradientAL", "Hybrid", "make_method", "batch_gradients", "select", "run",
+           "GradientAL", "Hybrid", "make_method", "batch_gradients", "axis_points", "select", "run",
            "SearchResult", "SELECT_RULES", "selection_key", "goal_violation"]
